@@ -1,0 +1,1 @@
+"""Decentralized UAV swarm protection of a ground target (ROS-free core + thin ROS 2 nodes)."""

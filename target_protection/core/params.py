@@ -1,0 +1,209 @@
+"""Parameters of one Defender's brain, grouped by module, with defaults and validation.
+
+Every dataclass is frozen; build one from a YAML mapping with
+:func:`target_protection.core.validation.from_mapping`, which refuses unknown keys and calls
+``validate()`` (a :class:`ParameterError` names the dotted key). Units are SI, angles in radians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from target_protection.core.validation import (
+    ParameterError,
+    require_all_positive,
+    require_int_at_least,
+    require_non_negative,
+    require_positive,
+    require_range,
+)
+
+
+@dataclass(frozen=True)
+class TargetFilterParams:
+    """LIEKF of one target (SPEC §3). Standard deviations; squared in code.
+
+    initial_std: P₀ for [x m, y m, θ rad, ω rad/s, v m/s, z_g m] (body-frame error state).
+    process_std: continuous-time spectral densities' square roots for the same entries:
+    [m/√s, m/√s, rad/√s, rad/s/√s, m/s/√s, m/√s].
+    measurement_std: raw relative measurement noise per axis, m (body frame of the Defender).
+    """
+
+    initial_std: tuple[float, ...] = (1.0, 1.0, math.pi, 0.5, 0.2, 0.05)
+    process_std: tuple[float, ...] = (0.01, 0.01, 0.05, 0.1, 0.1, 0.01)
+    measurement_std: float = 0.02
+    gate_probability: float = 0.999  # χ²(3) quantile for NIS gating; 1.0 disables gating
+    lost_after_rejections: int = 5  # consecutive gated updates before re-initialization
+    max_lag_s: float = 0.5  # oldest measurement (relative to the filter's time) still processed
+    future_tolerance_s: float = 1e-3  # stamps further ahead than this are refused
+    zupt_enabled: bool = True
+    zupt_enter_speed: float = 0.03  # m/s: v̂ below this (and the test below) → stopped
+    zupt_exit_speed: float = 0.06  # m/s: hysteresis
+    zupt_position_noise_scale: float = 0.1  # position process noise factor while stopped
+    zupt_yaw_rate_std: float = 0.01  # rad/s: ω pseudo-measurement noise while stopped
+
+    def validate(self) -> None:
+        require_all_positive("initial_std", self.initial_std, 6)
+        require_all_positive("process_std", self.process_std, 6)
+        require_positive("measurement_std", self.measurement_std)
+        require_range("gate_probability", self.gate_probability, 0.5, 1.0)
+        require_int_at_least("lost_after_rejections", self.lost_after_rejections, 1)
+        require_positive("max_lag_s", self.max_lag_s)
+        require_non_negative("future_tolerance_s", self.future_tolerance_s)
+        require_non_negative("zupt_enter_speed", self.zupt_enter_speed)
+        require_non_negative("zupt_exit_speed", self.zupt_exit_speed)
+        if self.zupt_exit_speed < self.zupt_enter_speed:
+            raise ParameterError("zupt_exit_speed", "must be >= zupt_enter_speed (hysteresis)")
+        require_range("zupt_position_noise_scale", self.zupt_position_noise_scale, 0.0, 1.0)
+        require_positive("zupt_yaw_rate_std", self.zupt_yaw_rate_std)
+
+
+def _aerial_filter() -> TargetFilterParams:
+    """Target 2 profile: covariance relaxation of x, y and z_g (SPEC §3, paper §III-C)."""
+    return TargetFilterParams(
+        initial_std=(1.0, 1.0, math.pi, 0.5, 0.3, 0.2),
+        process_std=(0.1, 0.1, 0.5, 0.5, 0.3, 0.2),
+        zupt_enabled=False,
+    )
+
+
+@dataclass(frozen=True)
+class PhaseFilterParams:
+    """Phase-gap Kalman filter (SPEC §4). Angles in rad."""
+
+    initial_std: float = 0.5  # rad, of each gap at the first measurement
+    process_std: float = 0.05  # rad/√s: unmodelled gap-rate change (random walk residual)
+    measurement_std: float = 0.02  # m per axis, raw relative measurements (builds R from geometry)
+    min_radius: float = 0.05  # m: scans with a Defender closer than this to the target give no gap update
+    gap_guard: float = 0.05  # rad: gaps are kept in [gap_guard, 2π − gap_guard]
+
+    def validate(self) -> None:
+        require_positive("initial_std", self.initial_std)
+        require_positive("process_std", self.process_std)
+        require_positive("measurement_std", self.measurement_std)
+        require_positive("min_radius", self.min_radius)
+        require_range("gap_guard", self.gap_guard, 1e-6, 0.5)
+
+
+@dataclass(frozen=True)
+class EncirclementParams:
+    """Adaptive encirclement (SPEC §5.1). r in m, ω in rad/s, heights in m."""
+
+    r_min: float = 0.5
+    k_phi: float = 2.1  # rad²/s: phase-law gain (used as is unless kappa is set)
+    kappa: float = 0.0  # if > 0: k_phi = kappa·(2π/n)² with n = seen Defenders + 1 (large swarms)
+    k_r: float = 15.0
+    k_omega: float = 1.1
+    omega_min: float = 0.0
+    omega_max: float = 3.0
+    height_over_ground: float = 0.5  # h above ẑ_g of Target 1
+    height_over_intruder: float = 0.0  # h above Target 2's estimated altitude
+
+    def validate(self) -> None:
+        require_positive("r_min", self.r_min)
+        require_positive("k_phi", self.k_phi)
+        require_non_negative("kappa", self.kappa)
+        require_non_negative("k_r", self.k_r)
+        if not self.k_omega > 1.0:
+            raise ParameterError("k_omega", f"must be > 1 (Defenders must outrun the target), got {self.k_omega!r}")
+        require_non_negative("omega_min", self.omega_min)
+        require_positive("omega_max", self.omega_max)
+        if self.omega_min > self.omega_max:
+            raise ParameterError("omega_min", "must be <= omega_max")
+        require_non_negative("height_over_ground", self.height_over_ground)
+        require_range("height_over_intruder", self.height_over_intruder, -5.0, 5.0)
+
+
+@dataclass(frozen=True)
+class FlockingParams:
+    """Olfati-Saber (2006) flocking, Algorithm 2 (SPEC §5.2). Distances m, speeds m/s."""
+
+    spacing: float = 0.7  # d: desired inter-Defender distance (≥ 0.5 m separation)
+    interaction_ratio: float = 1.2  # r = ratio·d: interaction range
+    sigma_epsilon: float = 0.1  # σ-norm parameter ε
+    bump_h: float = 0.2  # bump function plateau h ∈ (0, 1)
+    action_a: float = 5.0  # φ's a (0 < a ≤ b)
+    action_b: float = 5.0
+    c1_alpha: float = 3.0  # gradient gain among Defenders
+    c2_alpha: float = 2.0  # velocity consensus gain (2√c1 for critical damping)
+    c1_gamma: float = 1.0  # navigational feedback position gain toward the target
+    c2_gamma: float = 1.5  # navigational feedback velocity gain
+    max_speed: float = 1.0
+    arrival_factor: float = 1.5  # leave TRANSITION within arrival_factor·r_min of Target 2
+
+    def validate(self) -> None:
+        for key in ("spacing", "sigma_epsilon", "action_a", "action_b", "c1_alpha", "c2_alpha",
+                    "c1_gamma", "c2_gamma", "max_speed", "arrival_factor"):
+            require_positive(key, getattr(self, key))
+        if self.interaction_ratio <= 1.0:
+            raise ParameterError("interaction_ratio", "must be > 1")
+        require_range("bump_h", self.bump_h, 1e-6, 1.0 - 1e-6)
+        if self.action_a > self.action_b:
+            raise ParameterError("action_a", "must be <= action_b")
+
+
+@dataclass(frozen=True)
+class NeutralizationParams:
+    """Collapse onto Target 2 (SPEC §5.3)."""
+
+    shrink_rate: float = 0.25  # m/s
+    r_stop: float = 0.02  # m: DONE when the commanded radius reaches this
+
+    def validate(self) -> None:
+        require_positive("shrink_rate", self.shrink_rate)
+        require_positive("r_stop", self.r_stop)
+
+
+@dataclass(frozen=True)
+class MissionParams:
+    """Phase manager (SPEC §6). Zone radii are horizontal distances from estimated Target 1."""
+
+    r_detec: float = 3.5
+    r_safe: float = 1.0
+    detect_scans: int = 3  # consecutive in-zone scans before TRANSITION
+    detect_window_s: float = 0.5  # ... spanning at most this long
+    zone_hysteresis: float = 0.3  # m: leave the yellow zone only beyond r_detec + this
+    intruder_lost_timeout_s: float = 2.0  # no intruder measurement for this long → return
+    takeoff_tolerance: float = 0.05  # m: TAKEOFF ends within this of the hover height
+
+    def validate(self) -> None:
+        require_positive("r_detec", self.r_detec)
+        require_positive("r_safe", self.r_safe)
+        if self.r_safe >= self.r_detec:
+            raise ParameterError("r_safe", f"must be < r_detec ({self.r_detec}), got {self.r_safe}")
+        require_int_at_least("detect_scans", self.detect_scans, 1)
+        require_positive("detect_window_s", self.detect_window_s)
+        require_non_negative("zone_hysteresis", self.zone_hysteresis)
+        require_positive("intruder_lost_timeout_s", self.intruder_lost_timeout_s)
+        require_positive("takeoff_tolerance", self.takeoff_tolerance)
+
+
+@dataclass(frozen=True)
+class DefenderParams:
+    """Everything one Defender's brain is configured with."""
+
+    control_rate_hz: float = 100.0
+    target_ground: TargetFilterParams = field(default_factory=TargetFilterParams)
+    target_aerial: TargetFilterParams = field(default_factory=_aerial_filter)
+    phase_filter: PhaseFilterParams = field(default_factory=PhaseFilterParams)
+    encirclement: EncirclementParams = field(default_factory=EncirclementParams)
+    flocking: FlockingParams = field(default_factory=FlockingParams)
+    neutralization: NeutralizationParams = field(default_factory=NeutralizationParams)
+    mission: MissionParams = field(default_factory=MissionParams)
+
+    @property
+    def dt(self) -> float:
+        """Control period, s."""
+        return 1.0 / self.control_rate_hz
+
+    def validate(self) -> None:
+        require_range("control_rate_hz", self.control_rate_hz, 1.0, 1000.0)
+        for name in ("target_ground", "target_aerial", "phase_filter", "encirclement", "flocking",
+                     "neutralization", "mission"):
+            try:
+                getattr(self, name).validate()
+            except ParameterError as error:
+                raise ParameterError(f"{name}.{error.key}", error.message) from None
+        if self.neutralization.r_stop >= self.encirclement.r_min:
+            raise ParameterError("neutralization.r_stop", "must be < encirclement.r_min")

@@ -1,0 +1,97 @@
+"""Parameter validation shared by every parameter dataclass of the core and the simulator.
+
+A parameter set is refused as a whole, with a message naming the offending key, so that a
+Defender node or a scenario file never starts half-configured.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import fields, is_dataclass, replace
+from typing import Any, TypeVar
+
+
+class ParameterError(ValueError):
+    """An invalid parameter: ``key`` is its dotted name (e.g. ``encirclement.k_phi``)."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"{key}: {message}")
+        self.key = key
+        self.message = message
+
+
+def _finite(key: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParameterError(key, f"must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ParameterError(key, f"must be finite, got {value!r}")
+    return float(value)
+
+
+def require_positive(key: str, value: float) -> None:
+    if _finite(key, value) <= 0.0:
+        raise ParameterError(key, f"must be > 0, got {value!r}")
+
+
+def require_non_negative(key: str, value: float) -> None:
+    if _finite(key, value) < 0.0:
+        raise ParameterError(key, f"must be >= 0, got {value!r}")
+
+
+def require_range(key: str, value: float, low: float, high: float) -> None:
+    """``low <= value <= high``."""
+    v = _finite(key, value)
+    if not low <= v <= high:
+        raise ParameterError(key, f"must be in [{low}, {high}], got {value!r}")
+
+
+def require_int_at_least(key: str, value: int, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ParameterError(key, f"must be an integer, got {value!r}")
+    if value < low:
+        raise ParameterError(key, f"must be >= {low}, got {value!r}")
+
+
+def require_all_positive(key: str, values: Iterable[float], length: int) -> None:
+    items = list(values)
+    if len(items) != length:
+        raise ParameterError(key, f"must have {length} entries, got {len(items)}")
+    for index, item in enumerate(items):
+        require_positive(f"{key}[{index}]", item)
+
+
+T = TypeVar("T")
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
+    """Build dataclass ``cls`` from ``data`` (defaults for missing keys, nested dataclasses
+    recursed), refusing unknown keys; then call its ``validate()`` if it has one.
+
+    Lists become tuples so that the result stays hashable and immutable.
+    """
+    if not isinstance(data, Mapping):
+        raise ParameterError(prefix.rstrip(".") or "<root>", f"must be a mapping, got {type(data).__name__}")
+    assert is_dataclass(cls)
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ParameterError(prefix + str(unknown[0]), f"unknown key (known: {', '.join(sorted(known))})")
+    default = cls()
+    changes: dict[str, Any] = {}
+    for name, value in data.items():
+        current = getattr(default, name)
+        if is_dataclass(current):
+            changes[name] = from_mapping(type(current), value, f"{prefix}{name}.")
+        elif isinstance(value, list):
+            changes[name] = tuple(value)
+        else:
+            changes[name] = value
+    result = replace(default, **changes)  # type: ignore[type-var]
+    validate = getattr(result, "validate", None)
+    if validate is not None:
+        try:
+            validate()
+        except ParameterError as error:
+            raise ParameterError(prefix + error.key, error.message) from None
+    return result
