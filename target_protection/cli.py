@@ -1,1 +1,135 @@
-def main() -> None: ...
+"""``target-protection``: the package's command line (one entry point, a subcommand per job).
+
+Invalid input (an unknown scenario, a bad parameter) is reported on stderr with the offending key
+and exit status 2, before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from target_protection.core.validation import ParameterError
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed without a traceback, exit status 2."""
+
+
+def _write_json(path: Path, document: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
+
+
+def _parse_overrides(items: Sequence[str]) -> dict[str, object]:
+    import yaml
+
+    overrides: dict[str, object] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--param expects KEY=VALUE, got {item!r}")
+        overrides[key] = yaml.safe_load(text)
+    return overrides
+
+
+def _load(args: argparse.Namespace) -> Any:
+    from target_protection.sim.scenario import load_scenario
+
+    return load_scenario(args.scenario, _parse_overrides(args.param))
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from target_protection.analysis.figures import write_figures
+    from target_protection.analysis.metrics import compute_metrics
+    from target_protection.analysis.summary import format_run_summary
+    from target_protection.sim.runner import run
+
+    scenario = _load(args)
+    result = run(scenario, args.seed)
+    metrics = compute_metrics(result.log)
+    out = Path(args.out)
+    _write_json(out / "metrics.json", metrics)
+    if not args.no_figures:
+        write_figures(result.log, out / "figures")
+    print(format_run_summary(metrics))
+    print(f"wrote {out / 'metrics.json'}" + ("" if args.no_figures else f" and {out / 'figures'}/"))
+    return 0
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from target_protection.campaign import run_campaign
+
+    scenario = _load(args)
+    if args.seeds < 1:
+        raise UsageError("--seeds must be >= 1")
+    summary = run_campaign(scenario, range(args.first_seed, args.first_seed + args.seeds), args.jobs, Path(args.out))
+    print(json.dumps({k: summary[k] for k in ("runs", "success_rate", "consistency")}, indent=2))
+    print(f"wrote {Path(args.out) / 'summary.json'}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from target_protection.bench import run_bench
+
+    report = run_bench(seed=args.seed)
+    text = json.dumps(report, indent=2)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="target-protection",
+        description="Decentralized UAV swarm protection of a ground target (no GPS, no communication).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def scenario_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--scenario", default="paper", help="scenario name (config/scenarios/NAME.yaml) or a path")
+        p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a scenario parameter by dotted key, e.g. defender.encirclement.k_phi=1.5")
+
+    p = sub.add_parser("simulate", help="one headless run: metrics.json, figures and a summary")
+    scenario_args(p)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(handler=cmd_simulate)
+
+    p = sub.add_parser("campaign", help="Monte Carlo over seeds, in parallel: summary.json")
+    scenario_args(p)
+    p.add_argument("--seeds", type=int, required=True, help="number of seeds")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(handler=cmd_campaign)
+
+    p = sub.add_parser("bench", help="timings of the core and the headless simulator, as JSON")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="also write the JSON here")
+    p.set_defaults(handler=cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args))
+    except (ParameterError, UsageError, FileNotFoundError) as error:
+        print(f"target-protection {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

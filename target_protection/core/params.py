@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from target_protection.core.validation import (
     ParameterError,
     require_all_positive,
+    require_bool,
     require_int_at_least,
     require_non_negative,
     require_positive,
@@ -51,6 +52,7 @@ class TargetFilterParams:
         require_int_at_least("lost_after_rejections", self.lost_after_rejections, 1)
         require_positive("max_lag_s", self.max_lag_s)
         require_non_negative("future_tolerance_s", self.future_tolerance_s)
+        require_bool("zupt_enabled", self.zupt_enabled)
         require_non_negative("zupt_enter_speed", self.zupt_enter_speed)
         require_non_negative("zupt_exit_speed", self.zupt_exit_speed)
         if self.zupt_exit_speed < self.zupt_enter_speed:

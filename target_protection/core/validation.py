@@ -53,7 +53,14 @@ def require_int_at_least(key: str, value: int, low: int) -> None:
         raise ParameterError(key, f"must be >= {low}, got {value!r}")
 
 
+def require_bool(key: str, value: object) -> None:
+    if not isinstance(value, bool):
+        raise ParameterError(key, f"must be true or false, got {value!r}")
+
+
 def require_all_positive(key: str, values: Iterable[float], length: int) -> None:
+    if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+        raise ParameterError(key, f"must be a list of {length} numbers, got {values!r}")
     items = list(values)
     if len(items) != length:
         raise ParameterError(key, f"must have {length} entries, got {len(items)}")
@@ -87,7 +94,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
             changes[name] = tuple(value)
         else:
             changes[name] = value
-    result = replace(default, **changes)  # type: ignore[type-var]
+    result = replace(default, **changes)
     validate = getattr(result, "validate", None)
     if validate is not None:
         try:

@@ -1,0 +1,60 @@
+"""Filter consistency across a Monte Carlo campaign (SPEC §9).
+
+NEES (6 dof) and NIS (3 dof) of the Target 1 filter at its PHASE1 updates are averaged across the M
+runs at each instant (runs aligned by time since start, per Defender index, on the 0.1 s scan grid).
+An instant is *in band* when that average lies in [χ²₀.₀₂₅(M·dof), χ²₀.₉₇₅(M·dof)] / M.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from target_protection.analysis.runlog import FloatArray
+
+NEES_DOF = 6
+NIS_DOF = 3
+SCAN_PERIOD_S = 0.1
+
+
+def chi2_band(runs: int, dof: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Two-sided band of the average of ``runs`` χ²(dof) variables."""
+    tail = (1.0 - confidence) / 2.0
+    total = runs * dof
+    return float(chi2.ppf(tail, total)) / runs, float(chi2.ppf(1.0 - tail, total)) / runs
+
+
+def consistency_summary(samples: Sequence[FloatArray], min_runs: int = 2) -> dict[str, Any]:
+    """``samples``: per run, rows (t, defender index, NEES, NIS). Instants seen in fewer than
+    ``min_runs`` runs are left out (no average to test)."""
+    groups: dict[tuple[int, int], list[tuple[float, float]]] = defaultdict(list)
+    for run in samples:
+        for t, defender, nees, nis in np.asarray(run).reshape(-1, 4):
+            groups[(round(t / SCAN_PERIOD_S), int(defender))].append((nees, nis))
+    nees_in = nis_in = instants = 0
+    all_nees: list[float] = []
+    all_nis: list[float] = []
+    for values in groups.values():
+        m = len(values)
+        if m < min_runs:
+            continue
+        instants += 1
+        nees_avg = float(np.mean([v[0] for v in values]))
+        nis_avg = float(np.mean([v[1] for v in values]))
+        low, high = chi2_band(m, NEES_DOF)
+        nees_in += low <= nees_avg <= high
+        low, high = chi2_band(m, NIS_DOF)
+        nis_in += low <= nis_avg <= high
+        all_nees.extend(v[0] for v in values)
+        all_nis.extend(v[1] for v in values)
+    return {
+        "instants": instants,
+        "nees_in_band_fraction": nees_in / instants if instants else None,
+        "nis_in_band_fraction": nis_in / instants if instants else None,
+        "nees_mean": float(np.mean(all_nees)) if all_nees else None,
+        "nis_mean": float(np.mean(all_nis)) if all_nis else None,
+    }

@@ -1,0 +1,75 @@
+"""``target-protection bench``: what the core and the headless simulator cost, measured here.
+
+Micro-benchmarks time the filters on realistic inputs with :mod:`timeit` (best of 5 repeats, per
+call). ``defender_step_us`` is one Defender's whole 100 Hz tick (odometry, any scan, predict,
+decide, command) over every tick of a headless paper run, update ticks included; the real-time
+factor comes from a separate untimed run of the same scenario and seed.
+"""
+
+from __future__ import annotations
+
+import resource
+import timeit
+from typing import Any
+
+import numpy as np
+
+from target_protection.core.liekf import TargetLIEKF
+from target_protection.core.params import DefenderParams
+from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps
+from target_protection.sim.runner import run
+from target_protection.sim.scenario import load_scenario
+
+
+def _per_call_us(statement: Any, number: int) -> float:
+    return min(timeit.repeat(statement, number=number, repeat=5)) / number * 1e6
+
+
+def _filter_timings(params: DefenderParams) -> dict[str, float]:
+    rng = np.random.default_rng(0)
+    liekf = TargetLIEKF(params.target_ground)
+    N = 0.02**2 * np.eye(3)
+    liekf.update(0.0, np.array([1.0, 0.5, 0.2]), N)
+    clock = {"t": 0.0}
+
+    def predict() -> None:
+        clock["t"] += 0.01
+        liekf.predict(clock["t"])
+
+    predict_us = _per_call_us(predict, 20000)
+    measurements = [np.array([1.0, 0.5, 0.2]) + rng.normal(0, 0.02, 3) for _ in range(64)]
+
+    def update() -> None:
+        clock["t"] += 0.1
+        liekf.predict(clock["t"])
+        liekf.update(clock["t"], measurements[int(clock["t"] * 10) % 64], N)
+
+    update_us = _per_call_us(update, 5000) - predict_us
+    gaps = PhaseGapFilter(params.phase_filter)
+    target = np.array([0.5, 0.0, -0.5])
+    friendlies = np.array([[0.5 + 0.5 * np.cos(a), 0.5 * np.sin(a), 0.0] for a in (2.1, 4.2)])
+
+    def gap_update() -> None:
+        measurement = measure_gaps(target, friendlies, 0.02, params.phase_filter.min_radius)
+        assert measurement is not None
+        gaps.update(measurement)
+
+    return {
+        "liekf_predict_us": predict_us,
+        "liekf_update_us": update_us,
+        "phase_filter_update_us": _per_call_us(gap_update, 20000),
+    }
+
+
+def run_bench(seed: int = 0) -> dict[str, Any]:
+    scenario = load_scenario("paper")
+    report: dict[str, Any] = _filter_timings(scenario.defender)
+    timed = run(scenario, seed, time_steps=True)
+    steps = np.asarray(timed.step_ns, dtype=float) / 1e3
+    report["defender_step_us"] = float(steps.mean())
+    report["defender_step_p99_us"] = float(np.percentile(steps, 99))
+    report["defender_ticks"] = int(steps.size)
+    untimed = run(scenario, seed).log
+    report["realtime_factor"] = {"3": float((untimed.t[-1] + untimed.dt) / untimed.wall_time_s)}
+    report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return report

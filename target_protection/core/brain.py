@@ -1,0 +1,283 @@
+"""One Defender's whole decision loop: its own odometry and relative scans in, a set-point out.
+
+:class:`DefenderBrain` is what a Defender node wraps and what the headless simulator drives. Its
+inputs are *only* :class:`~target_protection.core.types.Odometry` (own pose in own ``odom`` frame)
+and :class:`~target_protection.core.types.SensorScan` (relative points in own ``body`` frame), so
+decentralization is a property of the type signatures: nothing else can reach a Defender's logic.
+
+Per sensor scan (10 Hz) it forms virtual global measurements ``y = R m + p`` with ``N = R N_r Rᵀ``
+(SPEC §2), updates the target filters at the scan's capture stamp, measures the phase gaps around the
+target of the current phase and feeds the phase manager. Per control tick (100 Hz) it predicts every
+filter to the tick time and computes the command of the current phase:
+
+======================  ==================================================================
+TAKEOFF                 climb in place to ẑ_g(Target 1) + h
+PHASE1 / PHASE2         adaptive encirclement of Target 1 / Target 2 (SPEC §5.1)
+TRANSITION              Olfati-Saber flocking toward Target 2 (``return``: toward Target 1)
+NEUTRALIZATION          encirclement of Target 2 with a radius shrinking to r_stop (SPEC §5.3)
+DONE                    hold the last waypoint
+======================  ==================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from target_protection.core.encirclement import encircle
+from target_protection.core.flocking import Flocking
+from target_protection.core.liekf import TargetLIEKF, UpdateResult
+from target_protection.core.mission import MissionInputs, PhaseManager
+from target_protection.core.params import DefenderParams
+from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps
+from target_protection.core.types import Command, Counters, Odometry, Phase, SensorScan, TargetEstimate, Vector
+
+_ODOMETRY_HISTORY_S = 1.0  # odometry kept to place delayed scans at their capture pose
+_ENCIRCLED = {Phase.PHASE1: "ground", Phase.PHASE2: "intruder", Phase.NEUTRALIZATION: "intruder"}
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """What a Defender reports about itself at one tick (all in its own ``odom`` frame)."""
+
+    stamp: float
+    phase: Phase
+    target_ground: TargetEstimate | None
+    intruder: TargetEstimate | None
+    gaps: tuple[float, float] | None  # (d_ahead, d_behind), rad
+    n_neighbours: int
+    radius: float  # commanded encirclement radius, m (NaN outside encirclement)
+    omega: float  # commanded angular rate around the target, rad/s (NaN outside encirclement)
+
+
+class DefenderBrain:
+    """Estimation, control and mission logic of one Defender (no ROS, no clock, no world frame)."""
+
+    def __init__(self, params: DefenderParams) -> None:
+        params.validate()
+        self.params = params
+        self.ground = TargetLIEKF(params.target_ground)
+        self.intruder = TargetLIEKF(params.target_aerial)
+        self.gap_filter = PhaseGapFilter(params.phase_filter)
+        self.flocking = Flocking(params.flocking)
+        self.mission = PhaseManager(params.mission, params.encirclement.r_min, params.flocking.arrival_factor)
+        self.counters = Counters()
+        self._measurement_cov = params.target_ground.measurement_std**2 * np.eye(3)
+        self._odometry: deque[Odometry] = deque()
+        self._last_scan_stamp = -math.inf
+        self._last_intruder_seen: float | None = None
+        self._own_rate = 0.0
+        self._nominal_rate = 0.0
+        self._radius = math.nan
+        self._collapse_radius: float | None = None
+        self._last_command: Command | None = None
+        self.last_ground_update: UpdateResult | None = None
+
+    # ------------------------------------------------------------------ inputs
+    def on_odometry(self, odometry: Odometry) -> None:
+        """Own pose in own ``odom`` frame (100 Hz). Non-finite or out-of-order samples are refused."""
+        if not (
+            math.isfinite(odometry.stamp)
+            and np.isfinite(odometry.position).all()
+            and np.isfinite(odometry.rotation).all()
+            and np.isfinite(odometry.velocity).all()
+        ):
+            self.counters.add("odometry_non_finite")
+            return
+        if self._odometry and odometry.stamp < self._odometry[-1].stamp:
+            self.counters.add("odometry_out_of_order")
+            return
+        self._odometry.append(odometry)
+        while self._odometry[0].stamp < odometry.stamp - _ODOMETRY_HISTORY_S:
+            self._odometry.popleft()
+
+    def on_scan(self, scan: SensorScan) -> None:
+        """One relative scan (10 Hz), processed at its capture stamp."""
+        self.last_ground_update = None
+        pose = self._pose_at(scan.stamp)
+        if pose is None:
+            return
+        R, p = pose.rotation, pose.position
+        ground_rel = self._rotate_point(scan.target_ground, R, "target_ground")
+        intruder_rel = self._rotate_point(scan.intruder, R, "intruder")
+        friendlies_rel = self._rotate_friendlies(scan.friendlies, R)
+        N = R @ self._measurement_cov @ R.T
+
+        # A scan newer than the filters' last tick moves them forward to its stamp first; an older one
+        # is placed in their history by the filters themselves.
+        for target_filter in (self.ground, self.intruder):
+            if target_filter.initialized and scan.stamp > target_filter.time:
+                target_filter.predict(scan.stamp)
+        if ground_rel is not None:
+            self.last_ground_update = self.ground.update(scan.stamp, ground_rel + p, N)
+        intruder_measured = None
+        if intruder_rel is not None:
+            intruder_measured = intruder_rel + p
+            if self.intruder.update(scan.stamp, intruder_measured, N).accepted:
+                self._last_intruder_seen = scan.stamp
+
+        encircled = _ENCIRCLED.get(self.mission.phase)
+        centre_rel = ground_rel if encircled == "ground" else intruder_rel if encircled == "intruder" else None
+        if centre_rel is not None:
+            gaps = measure_gaps(
+                centre_rel, friendlies_rel, self.params.phase_filter.measurement_std, self.params.phase_filter.min_radius
+            )
+            if gaps is not None:
+                self.gap_filter.update(gaps)
+        self.flocking.observe(scan.stamp, friendlies_rel)
+        self._last_scan_stamp = max(self._last_scan_stamp, scan.stamp)
+        self._advance_mission(scan.stamp, True, intruder_measured, pose.position)
+
+    # ------------------------------------------------------------------ tick
+    def step(self, t: float) -> Command | None:
+        """Control tick at time ``t`` (s): predict, decide, command. None until odometry arrives."""
+        if not self._odometry:
+            return None
+        own = self._odometry[-1]
+        dt = self.params.dt
+        self.ground.predict(t)
+        self.intruder.predict(t)
+        if self.gap_filter.initialized:
+            self.gap_filter.predict(dt, self._own_rate, self._nominal_rate)
+        self._advance_mission(t, False, None, own.position)
+        command = self._command(t, own)
+        if command is not None:
+            self._last_command = command
+        return self._last_command
+
+    def telemetry(self, t: float) -> Telemetry:
+        ground = self.ground.estimate() if self.ground.initialized else None
+        intruder = self.intruder.estimate() if self.intruder.initialized else None
+        gaps = self.gap_filter.gaps if self.gap_filter.initialized else None
+        return Telemetry(t, self.mission.phase, ground, intruder, gaps, self.gap_filter.n_neighbours,
+                         self._radius, self._own_rate)
+
+    @property
+    def phase(self) -> Phase:
+        return self.mission.phase
+
+    # ------------------------------------------------------------------ internals
+    def _pose_at(self, stamp: float) -> Odometry | None:
+        """The odometry sample at or just before a scan's capture stamp."""
+        if not math.isfinite(stamp):
+            self.counters.add("scan_non_finite_stamp")
+            return None
+        if not self._odometry:
+            self.counters.add("scan_without_odometry")
+            return None
+        if stamp > self._odometry[-1].stamp + self.params.target_ground.future_tolerance_s:
+            self.counters.add("scan_from_future")
+            return None
+        for sample in reversed(self._odometry):
+            if sample.stamp <= stamp + 1e-9:
+                return sample
+        self.counters.add("scan_too_old")
+        return None
+
+    def _rotate_point(self, point: Vector | None, R: Vector, name: str) -> Vector | None:
+        if point is None:
+            return None
+        if not np.isfinite(point).all():
+            self.counters.add(f"{name}_non_finite")
+            return None
+        return R @ point
+
+    def _rotate_friendlies(self, friendlies: Vector, R: Vector) -> Vector:
+        points = np.asarray(friendlies, dtype=float).reshape(-1, 3)
+        finite = np.isfinite(points).all(axis=1)
+        if not finite.all():
+            self.counters.add("friendly_non_finite", int((~finite).sum()))
+            points = points[finite]
+        return points @ R.T
+
+    def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector) -> None:
+        before = self.mission.phase
+        ground = self.ground.estimate() if self.ground.initialized else None
+        intruder = self.intruder.estimate() if self.intruder.initialized else None
+        if intruder is not None and (
+            self._last_intruder_seen is None
+            or t - self._last_intruder_seen > self.params.mission.intruder_lost_timeout_s
+        ):
+            intruder = None
+        hover = self._hover_height(ground)
+        inputs = MissionInputs(
+            t=t,
+            scan=scan,
+            target_ground_xy=None if ground is None else ground.position[:2],
+            intruder_measured=intruder_measured,
+            intruder_estimate=None if intruder is None else intruder.position,
+            own_position=own_position,
+            takeoff_complete=hover is not None
+            and abs(own_position[2] - hover) < self.params.mission.takeoff_tolerance,
+            collapse_complete=self._collapse_radius is not None
+            and self._collapse_radius <= self.params.neutralization.r_stop,
+        )
+        transition = self.mission.update(inputs)
+        if transition is None:
+            return
+        if _ENCIRCLED.get(transition.to_phase) != _ENCIRCLED.get(before):
+            self.gap_filter.reset()  # gaps are measured around another centre now
+            self._own_rate = self._nominal_rate = 0.0
+        if transition.to_phase in (Phase.TRANSITION, Phase.PHASE1):
+            self.flocking.reset()
+        if transition.to_phase is Phase.NEUTRALIZATION:
+            self._collapse_radius = self._radius if math.isfinite(self._radius) else self.params.encirclement.r_min
+
+    def _hover_height(self, ground: TargetEstimate | None) -> float | None:
+        if ground is None:
+            return None
+        return float(ground.position[2]) + self.params.encirclement.height_over_ground
+
+    def _command(self, t: float, own: Odometry) -> Command | None:
+        phase = self.mission.phase
+        ground = self.ground.estimate() if self.ground.initialized else None
+        intruder = self.intruder.estimate() if self.intruder.initialized else None
+        self._radius = math.nan
+        if phase is Phase.TAKEOFF:
+            hover = self._hover_height(ground)
+            if hover is None:
+                return None
+            waypoint = np.array([own.position[0], own.position[1], hover])
+            return Command(t, waypoint, np.zeros(3))
+        if phase is Phase.DONE:
+            return None
+        if phase is Phase.TRANSITION:
+            returning = self.mission.cause == "intruder_left" or self.mission.cause == "intruder_lost"
+            goal = ground if returning else intruder
+            if goal is None:
+                return None
+            height = self.params.encirclement.height_over_ground if returning else self.params.encirclement.height_over_intruder
+            goal_point = goal.position + np.array([0.0, 0.0, height])
+            goal_velocity = np.array([*goal.velocity_xy, 0.0])
+            flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)
+            return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity)
+        centre = ground if phase is Phase.PHASE1 else intruder
+        if centre is None:
+            return None
+        enc = self.params.encirclement
+        height = enc.height_over_ground if phase is Phase.PHASE1 else enc.height_over_intruder
+        radius = None
+        if phase is Phase.NEUTRALIZATION and self._collapse_radius is not None:
+            self._collapse_radius = max(
+                self.params.neutralization.r_stop,
+                self._collapse_radius - self.params.neutralization.shrink_rate * self.params.dt,
+            )
+            radius = self._collapse_radius
+        gaps = self.gap_filter.gaps if self.gap_filter.initialized and self.gap_filter.n_neighbours > 0 else None
+        result = encircle(
+            own.position,
+            centre.position,
+            centre.velocity_xy,
+            gaps,
+            enc,
+            self.params.dt,
+            height,
+            radius=radius,
+            n_defenders=self.gap_filter.n_neighbours + 1 if gaps is not None else None,
+            gap_guard=self.params.phase_filter.gap_guard,
+        )
+        self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
+        return Command(t, result.position, result.velocity)

@@ -1,0 +1,125 @@
+"""Headless run: the simulated world and one independent :class:`DefenderBrain` per Defender.
+
+Each brain gets only what its ROS node would get: its own odometry every tick and its own sensor
+scans when they are delivered. The runner records ground truth and every brain's telemetry into a
+:class:`~target_protection.analysis.runlog.RunLog`, and optionally times each Defender's tick.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, truncate, world_to_odom
+from target_protection.core.brain import DefenderBrain
+from target_protection.core.liekf import nees
+from target_protection.core.types import Phase
+from target_protection.sim.scenario import Scenario
+from target_protection.sim.world import World, WorldTruth
+
+
+@dataclass
+class RunResult:
+    log: RunLog
+    step_ns: list[int] = field(default_factory=list)  # one Defender's whole tick, when timed
+
+
+def run(
+    scenario: Scenario,
+    seed: int,
+    *,
+    time_steps: bool = False,
+    on_tick: Callable[[World, dict[str, DefenderBrain]], None] | None = None,
+) -> RunResult:
+    """Run ``scenario`` with ``seed`` to its outcome. ``on_tick`` sees the world and brains each tick
+    (recording a bag, say) after the brains have stepped and before the world advances."""
+    world = World(scenario, seed)
+    brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
+    samples = int(math.ceil(scenario.duration_s / world.dt)) + 2
+    log = allocate(scenario.name, seed, world.defender_names, samples, world.dt)
+    index = {name: i for i, name in enumerate(world.defender_names)}
+    consistency: list[tuple[float, int, float, float]] = []
+    step_ns: list[int] = []
+    clock = time.perf_counter_ns
+    wall_start = time.perf_counter()
+    k = 0
+    while world.outcome is None and k < samples:
+        t = world.t
+        commands = {}
+        truth = world.truth
+        for name in world.active_defenders():
+            brain = brains[name]
+            started = clock() if time_steps else 0
+            brain.on_odometry(world.odometry(name))
+            updated = False
+            for scan in world.scans(name):
+                brain.on_scan(scan)
+                updated |= brain.last_ground_update is not None and brain.last_ground_update.accepted
+            command = brain.step(t)
+            if time_steps:
+                step_ns.append(clock() - started)
+            if command is not None:
+                commands[name] = command
+            if updated and brain.phase is Phase.PHASE1:
+                consistency.append(_consistency_row(t, index[name], brain, truth))
+        _record(log, k, truth, brains, index, t)
+        if on_tick is not None:
+            on_tick(world, brains)
+        world.step(commands)
+        k += 1
+    log = truncate(log, k)
+    log.wall_time_s = time.perf_counter() - wall_start
+    log.outcome = world.outcome or "timeout"
+    log.events = world.events()
+    log.transitions = [
+        {**transition.as_dict(), "defender": name}
+        for name, brain in brains.items()
+        for transition in brain.mission.transitions
+    ]
+    log.consistency = np.array(consistency, dtype=float).reshape(-1, 4)
+    log.counters = {name: {**brain.counters.counts, **brain.ground.counters.counts} for name, brain in brains.items()}
+    return RunResult(log, step_ns)
+
+
+def _consistency_row(t: float, i: int, brain: DefenderBrain, truth: WorldTruth) -> tuple[float, int, float, float]:
+    """NEES of Defender i's Target 1 estimate at time t against the truth in its odom frame, and its NIS."""
+    transform = truth.odom_from_world[i]
+    position = world_to_odom(transform, truth.ground_position)
+    estimate = brain.ground.estimate()
+    value = nees(
+        estimate, float(position[0]), float(position[1]), truth.ground_heading + float(transform[3]),
+        truth.ground_yaw_rate, truth.ground_speed, float(position[2]),
+    )
+    update = brain.last_ground_update
+    return (t, i, value, update.nis if update is not None else math.nan)
+
+
+def _record(log: RunLog, k: int, truth: WorldTruth, brains: dict[str, DefenderBrain], index: dict[str, int],
+            t: float) -> None:
+    log.t[k] = t
+    log.ground_position[k] = truth.ground_position
+    log.ground_heading[k] = truth.ground_heading
+    log.ground_speed[k] = truth.ground_speed
+    log.ground_yaw_rate[k] = truth.ground_yaw_rate
+    log.intruder_position[k] = truth.intruder_position
+    log.intruder_velocity[k] = truth.intruder_velocity
+    log.defender_position[k] = truth.defender_positions
+    log.odom_from_world[k] = truth.odom_from_world
+    for name, brain in brains.items():
+        i = index[name]
+        if not np.isfinite(truth.defender_positions[i]).all():
+            log.phase[k, i] = ABSENT
+            continue
+        tele = brain.telemetry(t)
+        log.phase[k, i] = PHASE_CODE[tele.phase]
+        for target, row in ((tele.target_ground, log.est_ground), (tele.intruder, log.est_intruder)):
+            if target is not None:
+                row[k, i, :3] = target.position
+                row[k, i, 3:] = (target.heading, target.yaw_rate, target.speed)
+        if tele.gaps is not None:
+            log.gaps[k, i] = tele.gaps
+        log.radius[k, i] = tele.radius

@@ -1,0 +1,138 @@
+"""Metrics against hand-built logs whose answers are known in closed form."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from target_protection.analysis.consistency import chi2_band, consistency_summary
+from target_protection.analysis.metrics import (
+    compute_metrics,
+    count_collisions,
+    returning_mask,
+    true_ahead_gaps,
+)
+from target_protection.analysis.runlog import PHASE_CODE, RunLog, allocate, world_to_odom
+from target_protection.analysis.summary import flatten, statistics
+from target_protection.core.types import Phase
+
+
+def circle_log(n: int = 3, samples: int = 200, radius: float = 0.5, offsets: list[float] | None = None) -> RunLog:
+    """n Defenders on a circle around a static Target 1, all in PHASE1, with per-Defender odom frames."""
+    log = allocate("test", 0, [f"d{i + 1}" for i in range(n)], samples, 0.01)
+    angles = np.array(offsets if offsets is not None else [2 * math.pi * i / n for i in range(n)])
+    log.ground_position[:] = (1.0, -2.0, 0.2)
+    log.ground_heading[:] = 0.3
+    log.ground_speed[:] = 0.0
+    log.ground_yaw_rate[:] = 0.0
+    spin = 0.2 * log.t  # the formation rotates rigidly
+    for i, a in enumerate(angles):
+        log.defender_position[:, i, 0] = 1.0 + radius * np.cos(a + spin)
+        log.defender_position[:, i, 1] = -2.0 + radius * np.sin(a + spin)
+        log.defender_position[:, i, 2] = 0.7
+    rng = np.random.default_rng(1)
+    log.odom_from_world[:] = np.concatenate([rng.uniform(-3, 3, (n, 3)), rng.uniform(-np.pi, np.pi, (n, 1))], axis=1)
+    log.phase[:] = PHASE_CODE[Phase.PHASE1]
+    truth_odom = world_to_odom(log.odom_from_world, log.ground_position[:, None, :])
+    log.est_ground[..., :3] = truth_odom
+    return log
+
+
+def test_world_to_odom_is_a_rigid_transform() -> None:
+    rng = np.random.default_rng(0)
+    transform = np.array([0.4, -1.0, 0.1, 1.2])
+    a, b = rng.normal(size=3), rng.normal(size=3)
+    mapped = world_to_odom(transform, np.stack([a, b]))
+    assert np.linalg.norm(mapped[0] - mapped[1]) == pytest.approx(np.linalg.norm(a - b))
+    assert mapped[0, 2] - a[2] == pytest.approx(0.1)
+
+
+def test_true_gaps_of_a_known_formation() -> None:
+    offsets = [0.0, math.radians(100.0), math.radians(250.0)]
+    log = circle_log(offsets=offsets)
+    gaps, leader = true_ahead_gaps(log.ground_position, log.defender_position, log.phase >= 0)
+    np.testing.assert_allclose(np.degrees(gaps[0]), [100.0, 150.0, 110.0], atol=1e-9)
+    assert leader[0].tolist() == [1, 2, 0]
+
+
+def test_perfect_estimates_give_zero_errors_and_exact_formation_metrics() -> None:
+    log = circle_log(n=4)
+    log.gaps[..., 0] = math.pi / 2
+    log.gaps[..., 1] = math.pi / 2
+    metrics = compute_metrics(log)
+    phase1 = metrics["phases"]["phase1"]
+    assert all(v == pytest.approx(0.0, abs=1e-12) for v in phase1["target_rmse_m"].values())
+    assert all(v == pytest.approx(0.0, abs=1e-9) for v in phase1["phase_gap_rmse_deg"].values())
+    assert phase1["formation_error_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert phase1["containment_fraction"] == 1.0
+    assert phase1["min_defender_distance_m"] == pytest.approx(0.5 * math.sqrt(2))
+    assert phase1["radius_min_m"] == pytest.approx(0.5)
+    assert phase1["duration_s"] == pytest.approx(2.0)
+    assert metrics["phases"]["phase2"]["target_rmse_m"] == {"d1": None, "d2": None, "d3": None, "d4": None}
+
+
+def test_target_rmse_uses_each_defenders_own_frame() -> None:
+    log = circle_log()
+    log.est_ground[:, 1, 0] += 0.03  # d2 is 3 cm off along its own odom x
+    log.est_ground[:, 2, 2] -= 0.04  # d3 4 cm low
+    phase1 = compute_metrics(log)["phases"]["phase1"]
+    assert phase1["target_rmse_m"]["d1"] == pytest.approx(0.0, abs=1e-12)
+    assert phase1["target_rmse_m"]["d2"] == pytest.approx(0.03)
+    assert phase1["z_error_max_m"]["d3"] == pytest.approx(0.04)
+
+
+def test_containment_fails_with_a_gap_over_180_degrees() -> None:
+    log = circle_log(offsets=[0.0, math.radians(60.0), math.radians(120.0)])
+    phase1 = compute_metrics(log)["phases"]["phase1"]
+    assert phase1["containment_fraction"] == 0.0
+    assert phase1["true_gap_max_deg"] == pytest.approx(240.0)
+
+
+def test_collisions_are_counted_as_events_outside_neutralization() -> None:
+    log = circle_log(n=2, offsets=[0.0, math.pi])
+    log.defender_position[50:60, 1] = log.defender_position[50:60, 0] + [0.1, 0.0, 0.0]  # one close pass
+    log.defender_position[100:110, 1] = log.defender_position[100:110, 0] + [0.1, 0.0, 0.0]  # a second one
+    assert count_collisions(log) == 2
+    log.phase[100:110] = PHASE_CODE[Phase.NEUTRALIZATION]
+    assert count_collisions(log) == 1
+
+
+def test_return_transitions_track_target_one() -> None:
+    log = circle_log(n=2, offsets=[0.0, math.pi])
+    log.phase[100:150] = PHASE_CODE[Phase.TRANSITION]
+    log.transitions = [
+        {"t": 1.0, "defender": "d1", "from": "PHASE2", "to": "TRANSITION", "cause": "intruder_left"},
+        {"t": 1.0, "defender": "d2", "from": "PHASE1", "to": "TRANSITION", "cause": "intruder_detected"},
+    ]
+    mask = returning_mask(log)
+    assert mask[100:150, 0].all() and not mask[150:, 0].any()
+    assert not mask[:, 1].any()
+
+
+def test_flatten_averages_per_defender_values() -> None:
+    metrics = {"defenders": ["d1", "d2"], "seed": 3, "collisions": 0,
+               "phases": {"phase1": {"target_rmse_m": {"d1": 0.02, "d2": 0.04}, "ahead_fraction": None}}}
+    assert flatten(metrics) == {"collisions": 0.0, "phase1.target_rmse_m": pytest.approx(0.03)}
+    stats = statistics([{"a": 1.0}, {"a": 3.0}])
+    assert stats["a"]["mean"] == 2.0 and stats["a"]["max"] == 3.0
+
+
+def test_consistency_band_accepts_chi2_samples_and_rejects_scaled_ones() -> None:
+    rng = np.random.default_rng(5)
+    low, high = chi2_band(50, 6)
+    assert low < 6.0 < high
+
+    def runs(scale: float) -> list[np.ndarray]:
+        out = []
+        for _ in range(50):
+            t = np.arange(0, 30, 0.1)
+            out.append(np.stack([t, np.zeros_like(t), scale * rng.chisquare(6, t.size),
+                                 scale * rng.chisquare(3, t.size)], axis=1))
+        return out
+
+    good = consistency_summary(runs(1.0))
+    assert good["nees_in_band_fraction"] > 0.9 and good["nis_in_band_fraction"] > 0.9
+    bad = consistency_summary(runs(2.0))
+    assert bad["nees_in_band_fraction"] < 0.1
