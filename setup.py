@@ -16,8 +16,6 @@ setup(
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/config/scenarios", glob("config/scenarios/*.yaml")),
     ],
-    package_data={PACKAGE: ["config/*.yaml", "config/scenarios/*.yaml"]},
-    include_package_data=True,
     # ROS 2 (rclpy, message packages) is deliberately absent: on a ROS machine it comes from apt;
     # here requirements-ros.txt brings the PyPI wheels.
     install_requires=["numpy>=1.24", "scipy>=1.10", "matplotlib>=3.7", "PyYAML>=6", "rosbags>=0.10", "tqdm>=4.60"],

@@ -103,8 +103,9 @@ def test_return_transitions_track_target_one() -> None:
     log = circle_log(n=2, offsets=[0.0, math.pi])
     log.phase[100:150] = PHASE_CODE[Phase.TRANSITION]
     log.transitions = [
-        {"t": 1.0, "defender": "d1", "from": "PHASE2", "to": "TRANSITION", "cause": "intruder_left"},
-        {"t": 1.0, "defender": "d2", "from": "PHASE1", "to": "TRANSITION", "cause": "intruder_detected"},
+        {"t": 1.0, "defender": "d1", "from": "PHASE2", "to": "TRANSITION", "cause": "return:intruder_left"},
+        {"t": 1.0, "defender": "d2", "from": "PHASE1", "to": "TRANSITION", "cause": "attack:intruder_detected"},
+        {"t": 1.5, "defender": "d1", "from": "TRANSITION", "to": "PHASE1", "cause": "returned"},
     ]
     mask = returning_mask(log)
     assert mask[100:150, 0].all() and not mask[150:, 0].any()

@@ -26,6 +26,7 @@ from target_protection.analysis.runlog import (
     RunLog,
     world_to_odom,
 )
+from target_protection.core.mission import transition_kind
 from target_protection.core.types import Phase
 
 BoolArray = NDArray[np.bool_]
@@ -37,19 +38,16 @@ _CHUNK_ELEMENTS = 4_000_000  # bound on (samples × n × n) handled at once
 
 
 def returning_mask(log: RunLog) -> BoolArray:
-    """(K, n): True where a Defender is in a TRANSITION back to Target 1 (entered from PHASE2 or TRANSITION)."""
+    """(K, n): True where a Defender is in a TRANSITION back to Target 1 (entered with a ``return`` cause)."""
     mask = np.zeros(log.phase.shape, dtype=bool)
-    index = {name: i for i, name in enumerate(log.defenders)}
-    for item in sorted(log.transitions, key=lambda tr: tr["t"]):
-        if item["to"] != Phase.TRANSITION.value:
-            continue
-        if item["from"] not in (Phase.PHASE2.value, Phase.TRANSITION.value):
-            continue
-        i = index[item["defender"]]
-        start = int(np.searchsorted(log.t, item["t"] - 1e-9))
-        stay = log.phase[start:, i] == PHASE_CODE[Phase.TRANSITION]
-        end = start + (int(np.argmin(stay)) if not stay.all() else len(stay))
-        mask[start:end, i] = True
+    for i, name in enumerate(log.defenders):
+        own = sorted((tr for tr in log.transitions if tr["defender"] == name), key=lambda tr: tr["t"])
+        for current, following in zip(own, [*own[1:], None]):
+            if current["to"] != Phase.TRANSITION.value or transition_kind(current["cause"]) != "return":
+                continue
+            start = int(np.searchsorted(log.t, current["t"] - 1e-9))
+            stop = len(log.t) if following is None else int(np.searchsorted(log.t, following["t"] - 1e-9))
+            mask[start:stop, i] = True
     return mask
 
 

@@ -15,7 +15,8 @@ TAKEOFF                 climb in place to ẑ_g(Target 1) + h
 PHASE1 / PHASE2         adaptive encirclement of Target 1 / Target 2 (SPEC §5.1)
 TRANSITION              Olfati-Saber flocking toward Target 2 (``return``: toward Target 1)
 NEUTRALIZATION          encirclement of Target 2 with a radius shrinking to r_stop (SPEC §5.3)
-DONE                    hold the last waypoint
+DONE                    hold the collapse: stay at r_stop around Target 2 (a Defender that merely
+                        stopped would let a not-yet-intercepted attacker through)
 ======================  ==================================================================
 """
 
@@ -36,7 +37,8 @@ from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps
 from target_protection.core.types import Command, Counters, Odometry, Phase, SensorScan, TargetEstimate, Vector
 
 _ODOMETRY_HISTORY_S = 1.0  # odometry kept to place delayed scans at their capture pose
-_ENCIRCLED = {Phase.PHASE1: "ground", Phase.PHASE2: "intruder", Phase.NEUTRALIZATION: "intruder"}
+_ENCIRCLED = {Phase.PHASE1: "ground", Phase.PHASE2: "intruder", Phase.NEUTRALIZATION: "intruder",
+              Phase.DONE: "intruder"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,7 +111,7 @@ class DefenderBrain:
         # A scan newer than the filters' last tick moves them forward to its stamp first; an older one
         # is placed in their history by the filters themselves.
         for target_filter in (self.ground, self.intruder):
-            if target_filter.initialized and scan.stamp > target_filter.time:
+            if scan.stamp > target_filter.time:
                 target_filter.predict(scan.stamp)
         if ground_rel is not None:
             self.last_ground_update = self.ground.update(scan.stamp, ground_rel + p, N)
@@ -121,7 +123,9 @@ class DefenderBrain:
 
         encircled = _ENCIRCLED.get(self.mission.phase)
         centre_rel = ground_rel if encircled == "ground" else intruder_rel if encircled == "intruder" else None
-        if centre_rel is not None:
+        if centre_rel is not None and len(friendlies_rel) == 0:
+            self.gap_filter.reset()  # alone on the circle: no gaps to hold on to
+        elif centre_rel is not None:
             gaps = measure_gaps(
                 centre_rel, friendlies_rel, self.params.phase_filter.measurement_std, self.params.phase_filter.min_radius
             )
@@ -129,7 +133,7 @@ class DefenderBrain:
                 self.gap_filter.update(gaps)
         self.flocking.observe(scan.stamp, friendlies_rel)
         self._last_scan_stamp = max(self._last_scan_stamp, scan.stamp)
-        self._advance_mission(scan.stamp, True, intruder_measured, pose.position)
+        self._advance_mission(scan.stamp, True, intruder_measured, pose.position, *self._estimates())
 
     # ------------------------------------------------------------------ tick
     def step(self, t: float) -> Command | None:
@@ -142,8 +146,9 @@ class DefenderBrain:
         self.intruder.predict(t)
         if self.gap_filter.initialized:
             self.gap_filter.predict(dt, self._own_rate, self._nominal_rate)
-        self._advance_mission(t, False, None, own.position)
-        command = self._command(t, own)
+        ground, intruder = self._estimates()
+        self._advance_mission(t, False, None, own.position, ground, intruder)
+        command = self._command(t, own, ground, intruder)
         if command is not None:
             self._last_command = command
         return self._last_command
@@ -193,10 +198,15 @@ class DefenderBrain:
             points = points[finite]
         return points @ R.T
 
-    def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector) -> None:
-        before = self.mission.phase
+    def _estimates(self) -> tuple[TargetEstimate | None, TargetEstimate | None]:
+        """Current (Target 1, Target 2) estimates; None for a filter that has not started."""
         ground = self.ground.estimate() if self.ground.initialized else None
         intruder = self.intruder.estimate() if self.intruder.initialized else None
+        return ground, intruder
+
+    def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector,
+                         ground: TargetEstimate | None, intruder: TargetEstimate | None) -> None:
+        before = self.mission.phase
         if intruder is not None and (
             self._last_intruder_seen is None
             or t - self._last_intruder_seen > self.params.mission.intruder_lost_timeout_s
@@ -231,10 +241,9 @@ class DefenderBrain:
             return None
         return float(ground.position[2]) + self.params.encirclement.height_over_ground
 
-    def _command(self, t: float, own: Odometry) -> Command | None:
+    def _command(self, t: float, own: Odometry, ground: TargetEstimate | None,
+                 intruder: TargetEstimate | None) -> Command | None:
         phase = self.mission.phase
-        ground = self.ground.estimate() if self.ground.initialized else None
-        intruder = self.intruder.estimate() if self.intruder.initialized else None
         self._radius = math.nan
         if phase is Phase.TAKEOFF:
             hover = self._hover_height(ground)
@@ -242,10 +251,8 @@ class DefenderBrain:
                 return None
             waypoint = np.array([own.position[0], own.position[1], hover])
             return Command(t, waypoint, np.zeros(3))
-        if phase is Phase.DONE:
-            return None
         if phase is Phase.TRANSITION:
-            returning = self.mission.cause == "intruder_left" or self.mission.cause == "intruder_lost"
+            returning = self.mission.returning
             goal = ground if returning else intruder
             if goal is None:
                 return None
@@ -260,7 +267,7 @@ class DefenderBrain:
         enc = self.params.encirclement
         height = enc.height_over_ground if phase is Phase.PHASE1 else enc.height_over_intruder
         radius = None
-        if phase is Phase.NEUTRALIZATION and self._collapse_radius is not None:
+        if phase in (Phase.NEUTRALIZATION, Phase.DONE) and self._collapse_radius is not None:
             self._collapse_radius = max(
                 self.params.neutralization.r_stop,
                 self._collapse_radius - self.params.neutralization.shrink_rate * self.params.dt,

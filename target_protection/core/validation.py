@@ -71,9 +71,9 @@ def require_all_positive(key: str, values: Iterable[float], length: int) -> None
 T = TypeVar("T")
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
-    """Build dataclass ``cls`` from ``data`` (defaults for missing keys, nested dataclasses
-    recursed), refusing unknown keys; then call its ``validate()`` if it has one.
+def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "", base: T | None = None) -> T:
+    """Build dataclass ``cls`` from ``data`` over ``base`` (default: ``cls()``), nested dataclasses
+    recursed over their own current values, refusing unknown keys; then call ``validate()``.
 
     Lists become tuples so that the result stays hashable and immutable.
     """
@@ -84,12 +84,12 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ParameterError(prefix + str(unknown[0]), f"unknown key (known: {', '.join(sorted(known))})")
-    default = cls()
+    default = cls() if base is None else base
     changes: dict[str, Any] = {}
     for name, value in data.items():
         current = getattr(default, name)
         if is_dataclass(current):
-            changes[name] = from_mapping(type(current), value, f"{prefix}{name}.")
+            changes[name] = from_mapping(type(current), value, f"{prefix}{name}.", current)
         elif isinstance(value, list):
             changes[name] = tuple(value)
         else:

@@ -39,7 +39,7 @@ def run(
     (recording a bag, say) after the brains have stepped and before the world advances."""
     world = World(scenario, seed)
     brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
-    samples = int(math.ceil(scenario.duration_s / world.dt)) + 2
+    samples = math.ceil(scenario.duration_s / world.dt) + 2
     log = allocate(scenario.name, seed, world.defender_names, samples, world.dt)
     index = {name: i for i, name in enumerate(world.defender_names)}
     consistency: list[tuple[float, int, float, float]] = []

@@ -1,0 +1,133 @@
+"""Adaptive encirclement of a moving target (SPEC §5.1, paper §III-A), closed-loop radius variant.
+
+Stateless: the brain calls :func:`encircle` once per control tick with its own position, the
+filtered target state and the filtered phase gaps, all in its own ``odom`` frame (m, m/s, rad,
+rad/s, s). Rotation about the target is counter-clockwise (ω > 0 ahead), matching the gaps of
+:mod:`target_protection.core.phase_gaps`.
+
+Phase law (decision, SPEC §5.1):
+
+    ω_i = ω_d + k_φ (1/d_behind − 1/d_ahead),   d_ahead, d_behind ∈ (0, 2π) unwrapped.
+
+The paper's eq. 1 is ω_i = ω_d + k_φ (1/φ^{ki} + 1/φ^{ji}) with φ^{ki} = φ_i − φ_k and
+φ^{ji} = φ_i − φ_j wrapped to [−π, π]. The leader is ahead by d_ahead, so φ^{ki} = −d_ahead, and
+the follower behind by d_behind, so φ^{ji} = +d_behind: both laws agree while both gaps are ≤ π.
+Beyond π the wrap turns φ^{ki} = −d_ahead into 2π − d_ahead > 0 (and φ^{ji} into d_behind − 2π < 0):
+a far leader is read as a close follower, its term flips sign (−1/d → +1/(2π − d)) and jumps by
+2/π at d = π. That happens with n = 2 (whose equilibrium d = π sits exactly on the jump), with one
+neighbour seen, at start-up and after a loss; the unwrapped law stays smooth there.
+
+Stability (linearized about equal gaps D = 2π/n, gaps held for T_u): the gap dynamics are
+k_φ/D² times the ring Laplacian, whose eigenvalues reach −4, so forward stepping is stable only for
+k_φ < D²/(2 T_u) (:func:`stable_k_phi_bound`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from target_protection.core.params import EncirclementParams
+from target_protection.core.types import Vector
+
+TWO_PI = 2.0 * math.pi
+
+
+class EncircleCommand(NamedTuple):
+    """One encirclement set-point, in the Defender's ``odom`` frame.
+
+    position: (3,) waypoint, m. velocity: (3,) feed-forward, m/s (z = 0).
+    omega: commanded angular rate ω_i about the target, rad/s. nominal_omega: ω_d, rad/s.
+    radius: r_i, m. phase: measured own phase φ_i about the filtered target, rad.
+    """
+
+    position: Vector
+    velocity: Vector
+    omega: float
+    nominal_omega: float
+    radius: float
+    phase: float
+
+
+def stable_k_phi_bound(n: int, update_period: float) -> float:
+    """Largest stable phase-law gain k_φ (rad²/s) for ``n`` Defenders whose gap estimates change
+    every ``update_period`` s: (2π/n)² / (2 T_u) (SPEC §5.1)."""
+    if n < 2:
+        raise ValueError(f"n must be >= 2, got {n!r}")
+    if not update_period > 0.0:
+        raise ValueError(f"update_period must be > 0, got {update_period!r}")
+    spacing = TWO_PI / n
+    return spacing * spacing / (2.0 * update_period)
+
+
+def phase_law(omega_d: float, gaps: tuple[float, float] | None, k_phi: float, omega_max: float,
+              gap_guard: float) -> float:
+    """ω_i = ω_d + k_φ (1/d_behind − 1/d_ahead), saturated at ±omega_max (rad/s).
+
+    gaps: (d_ahead, d_behind) in rad, each clamped to [gap_guard, 2π − gap_guard]; None (no
+    neighbour known) gives ω_d. A bigger gap ahead than behind speeds the Defender up.
+    """
+    if gaps is None:
+        omega = omega_d
+    else:
+        d_ahead, d_behind = gaps
+        if not (math.isfinite(d_ahead) and math.isfinite(d_behind)):
+            raise ValueError(f"gaps must be finite, got {gaps!r}")
+        high = TWO_PI - gap_guard
+        d_ahead = min(max(d_ahead, gap_guard), high)
+        d_behind = min(max(d_behind, gap_guard), high)
+        omega = omega_d + k_phi * (1.0 / d_behind - 1.0 / d_ahead)
+    return max(-omega_max, min(omega_max, omega))
+
+
+def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: Vector,
+             gaps: tuple[float, float] | None, params: EncirclementParams, dt: float, height: float,
+             radius: float | None = None, n_defenders: int | None = None,
+             gap_guard: float = 0.05) -> EncircleCommand:
+    """Next encirclement waypoint and feed-forward velocity (SPEC §5.1).
+
+    own_position: (3,) m, own position in ``odom``. target_position: (3,) m, filtered target
+    (x, y, ẑ_g or altitude). target_velocity_xy: (2,) m/s, v_t (zero under ZUPT). gaps:
+    (d_ahead, d_behind) rad or None. dt: control period, s. height: h, m above the target's z.
+    radius: overrides r_i, m (neutralization collapse). n_defenders: swarm size n for
+    k_φ = κ (2π/n)² when ``params.kappa`` > 0. gap_guard: rad, see :func:`phase_law`.
+
+    * φ_i = atan2 of own minus target (horizontal).
+    * ω_d = max(k_ω ‖v_t‖ / r, ω_min) with r the un-stretched radius (``radius`` or r_min): the
+      stretch needs ω_i, which needs ω_d, and is at most k_r ‖v_t‖ Δt (0.054 m with the paper's gains).
+    * ω_i from :func:`phase_law`.
+    * r_i = r_min + max(0, k_r d_r cos α), d_r = ‖v_t‖ Δt, α between the next radial unit vector
+      u = [cos(φ_i + ω_i Δt), sin(φ_i + ω_i Δt)] and v_t, i.e. d_r cos α = Δt (u · v_t).
+    * p_des = p̂ + v_t Δt + r_i u, z_des = target z + h; velocity = v_t + ω_i r_i u⊥, z = 0.
+    """
+    if not dt > 0.0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    if radius is not None and not radius > 0.0:
+        raise ValueError(f"radius must be > 0, got {radius!r}")
+    ox, oy = own_position[0], own_position[1]
+    tx, ty, tz = target_position.tolist()
+    vx, vy = target_velocity_xy.tolist()
+    phase = math.atan2(oy - ty, ox - tx)
+    base_radius = params.r_min if radius is None else radius
+    omega_d = max(params.k_omega * math.hypot(vx, vy) / base_radius, params.omega_min)
+    k_phi = params.k_phi
+    if params.kappa > 0.0 and n_defenders is not None:
+        if n_defenders < 1:
+            raise ValueError(f"n_defenders must be >= 1, got {n_defenders!r}")
+        spacing = TWO_PI / n_defenders
+        k_phi = params.kappa * spacing * spacing
+    omega = phase_law(omega_d, gaps, k_phi, params.omega_max, gap_guard)
+    ux, uy = math.cos(phase + omega * dt), math.sin(phase + omega * dt)
+    if radius is None:
+        radius = params.r_min + max(0.0, params.k_r * dt * (ux * vx + uy * vy))
+    tangential = omega * radius
+    return EncircleCommand(
+        position=np.array((tx + vx * dt + radius * ux, ty + vy * dt + radius * uy, tz + height)),
+        velocity=np.array((vx - tangential * uy, vy + tangential * ux, 0.0)),
+        omega=omega,
+        nominal_omega=omega_d,
+        radius=radius,
+        phase=phase,
+    )

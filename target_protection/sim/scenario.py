@@ -1,0 +1,253 @@
+"""Scenarios: every parameter of the simulated world, plus the Defenders' brain parameters.
+
+A scenario file is YAML whose keys mirror :class:`Scenario` (nested mappings for the nested
+dataclasses). Defaults live in the dataclasses; a file states only what differs, and may start with
+``base: NAME`` (or a path) to inherit another scenario, deep-merged (mappings merge key by key,
+anything else, lists included, replaces). A bare name resolves to ``config/scenarios/NAME.yaml``,
+looked up in the installed package data and, for a source checkout, in the repository.
+
+Everything is validated on load; a bad value raises :class:`ParameterError` naming the dotted key
+(``sensors.noise_std``, ``defender.mission.r_safe``). Overrides use the same dotted keys.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from target_protection.core.params import DefenderParams
+from target_protection.core.validation import (
+    ParameterError,
+    from_mapping,
+    require_int_at_least,
+    require_non_negative,
+    require_positive,
+)
+from target_protection.sim.sensors import OdometryParams, SensorParams
+from target_protection.sim.targets import GroundTargetParams, IntruderParams
+from target_protection.sim.vehicles import VehicleParams
+
+SIM_DT = 0.01
+"""The world's fixed step, s (100 Hz): one brain tick per world step."""
+
+PACKING_FRACTION = 0.35
+"""Random sequential placement of discs jams near 0.55 of the area; stay well below it."""
+
+
+@dataclass(frozen=True)
+class LayoutParams:
+    """Where the Defenders start: on the ground, uniformly within ``spawn_radius_m`` (horizontal)
+    of Target 1, at least ``min_separation_m`` from each other and from Target 1; random yaw."""
+
+    spawn_radius_m: float = 1.5
+    min_separation_m: float = 0.3
+
+    def validate(self) -> None:
+        require_positive("spawn_radius_m", self.spawn_radius_m)
+        require_non_negative("min_separation_m", self.min_separation_m)
+        if self.min_separation_m >= self.spawn_radius_m:
+            raise ParameterError("min_separation_m", f"must be < spawn_radius_m ({self.spawn_radius_m})")
+
+    def capacity(self) -> int:
+        """How many Defenders can be placed reliably (plus Target 1's own spot)."""
+        if self.min_separation_m == 0.0:
+            return sys.maxsize
+        return int(PACKING_FRACTION * (2.0 * self.spawn_radius_m / self.min_separation_m + 1.0) ** 2) - 1
+
+
+@dataclass(frozen=True)
+class LossParams:
+    """Defenders removed from the world (``loss`` scenario): ``names[i]`` disappears at ``times_s[i]``."""
+
+    names: tuple[str, ...] = ()
+    times_s: tuple[float, ...] = ()
+
+    def validate(self) -> None:
+        if not isinstance(self.names, tuple) or not all(isinstance(n, str) for n in self.names):
+            raise ParameterError("names", f"must be a list of Defender names, got {self.names!r}")
+        if not isinstance(self.times_s, tuple) or len(self.times_s) != len(self.names):
+            raise ParameterError("times_s", f"must list one time per name ({len(self.names)}), got {self.times_s!r}")
+        for index, time in enumerate(self.times_s):
+            require_non_negative(f"times_s[{index}]", time)
+        if len(set(self.names)) != len(self.names):
+            raise ParameterError("names", f"must not repeat a Defender, got {self.names!r}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulated experiment (SPEC §7, §9). Frames: ``world`` (REP-103, z up); SI units."""
+
+    name: str = "default"
+    n_defenders: int = 3
+    duration_s: float = 180.0  # timeout
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    layout: LayoutParams = field(default_factory=LayoutParams)
+    target_ground: GroundTargetParams = field(default_factory=GroundTargetParams)
+    intruder: IntruderParams = field(default_factory=IntruderParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    odometry: OdometryParams = field(default_factory=OdometryParams)
+    loss: LossParams = field(default_factory=LossParams)
+    defender: DefenderParams = field(default_factory=DefenderParams)
+
+    @property
+    def dt(self) -> float:
+        """World step, s."""
+        return SIM_DT
+
+    @property
+    def defender_names(self) -> tuple[str, ...]:
+        """``d1`` … ``dn``."""
+        return tuple(f"d{i + 1}" for i in range(self.n_defenders))
+
+    def validate(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ParameterError("name", f"must be a non-empty string, got {self.name!r}")
+        require_int_at_least("n_defenders", self.n_defenders, 2)
+        require_positive("duration_s", self.duration_s)
+        for key in ("vehicle", "layout", "target_ground", "intruder", "sensors", "odometry", "loss", "defender"):
+            try:
+                getattr(self, key).validate()
+            except ParameterError as error:
+                raise ParameterError(f"{key}.{error.key}", error.message) from None
+        if not math.isclose(self.defender.control_rate_hz * SIM_DT, 1.0):
+            rate = self.defender.control_rate_hz
+            raise ParameterError("defender.control_rate_hz",
+                                 f"must equal the simulator rate {1.0 / SIM_DT:g} Hz, got {rate!r}")
+        if self.sensors.rate_hz * SIM_DT > 1.0:
+            raise ParameterError("sensors.rate_hz", f"must be <= {1.0 / SIM_DT:g} Hz, got {self.sensors.rate_hz!r}")
+        if self.n_defenders > self.layout.capacity():
+            gap = self.layout.min_separation_m
+            raise ParameterError("layout.spawn_radius_m",
+                                 f"too small to place {self.n_defenders} Defenders {gap} m apart")
+        unknown = sorted(set(self.loss.names) - set(self.defender_names))
+        if unknown:
+            have = ", ".join(self.defender_names)
+            raise ParameterError("loss.names", f"unknown Defender {unknown[0]!r} (have {have})")
+        if len(self.loss.names) >= self.n_defenders:
+            raise ParameterError("loss.names", "must leave at least one Defender")
+        mission = self.defender.mission
+        intruder = self.intruder
+        if intruder.enabled and intruder.attack_start_s >= self.duration_s:
+            raise ParameterError("intruder.attack_start_s", f"must be < duration_s ({self.duration_s}) "
+                                 "(set intruder.enabled: false for a run without attack)")
+        if intruder.retreat:
+            if not mission.r_safe < intruder.retreat_trigger_m < mission.r_detec:
+                raise ParameterError("intruder.retreat_trigger_m",
+                                     f"must lie between r_safe ({mission.r_safe}) and r_detec ({mission.r_detec}), "
+                                     f"got {intruder.retreat_trigger_m}")
+            leave = mission.r_detec + mission.zone_hysteresis
+            if intruder.retreat_to_m <= leave:
+                raise ParameterError("intruder.retreat_to_m",
+                                     f"must be > r_detec + zone_hysteresis ({leave:g}) so the swarm returns, "
+                                     f"got {intruder.retreat_to_m}")
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+def scenario_dirs() -> list[Path]:
+    """Folders searched for ``NAME.yaml``, in order: package data, ament/pip ``share``, the source tree."""
+    candidates = [Path(str(resources.files("target_protection"))) / "config" / "scenarios"]
+    prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p] + [sys.prefix]
+    candidates += [Path(p) / "share" / "target_protection" / "config" / "scenarios" for p in prefixes]
+    candidates.append(Path(__file__).resolve().parents[2] / "config" / "scenarios")
+    unique: list[Path] = []
+    for path in candidates:
+        if path.is_dir() and path not in unique:
+            unique.append(path)
+    return unique
+
+
+def available_scenarios() -> list[str]:
+    """Names of every scenario file found."""
+    return sorted({p.stem for folder in scenario_dirs() for p in folder.glob("*.yaml")})
+
+
+def resolve_scenario(name_or_path: str, relative_to: Path | None = None) -> Path:
+    """The file of a scenario: a path (absolute, or relative to ``relative_to`` then the working
+    directory) if it looks like one, else ``NAME.yaml`` in :func:`scenario_dirs`."""
+    if name_or_path.endswith((".yaml", ".yml")) or os.sep in name_or_path or "/" in name_or_path:
+        path = Path(name_or_path).expanduser()
+        if not path.is_absolute() and relative_to is not None and (relative_to / path).is_file():
+            return relative_to / path
+        if path.is_file():
+            return path
+        raise FileNotFoundError(f"scenario file not found: {name_or_path}")
+    if relative_to is not None and (relative_to / f"{name_or_path}.yaml").is_file():
+        return relative_to / f"{name_or_path}.yaml"
+    for folder in scenario_dirs():
+        path = folder / f"{name_or_path}.yaml"
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"unknown scenario {name_or_path!r} (known: {', '.join(available_scenarios())})")
+
+
+def deep_merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """``update`` over ``base``: nested mappings merge, other values (lists too) replace."""
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def dotted_to_nested(overrides: Mapping[str, object]) -> dict[str, Any]:
+    """``{"sensors.noise_std": 0}`` → ``{"sensors": {"noise_std": 0}}`` (merged in order)."""
+    nested: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if not isinstance(key, str) or not key or any(not part for part in key.split(".")):
+            raise ParameterError(str(key), "override keys must be dotted names like sensors.noise_std")
+        node: Any = value
+        for part in reversed(key.split(".")):
+            node = {part: node}
+        nested = deep_merge(nested, node)
+    return nested
+
+
+def _read(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    """One file with its ``base:`` chain resolved (not yet validated)."""
+    resolved = path.resolve()
+    if resolved in chain:
+        cycle = " -> ".join(p.name for p in (*chain, resolved))
+        raise ParameterError("base", f"inheritance cycle: {cycle}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ParameterError("<file>", f"{path}: invalid YAML: {error}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ParameterError("<root>", f"{path}: must be a mapping, got {type(data).__name__}")
+    data = dict(data)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ParameterError("base", f"{path}: must be a scenario name or path, got {base!r}")
+    parent = _read(resolve_scenario(base, relative_to=path.parent), (*chain, resolved))
+    parent.pop("name", None)  # a derived file is named after itself unless it says otherwise
+    return deep_merge(parent, data)
+
+
+def load_scenario(name_or_path: str, overrides: Mapping[str, object] | None = None) -> Scenario:
+    """Load, inherit, override and validate a scenario.
+
+    ``name_or_path``: a bare name (``paper``) or a YAML path. ``overrides``: dotted keys applied last.
+    The scenario is named after its file unless the file sets ``name``.
+    Raises :class:`FileNotFoundError` for an unknown scenario, :class:`ParameterError` for bad content.
+    """
+    path = resolve_scenario(name_or_path)
+    data = _read(path, ())
+    data.setdefault("name", path.stem)
+    if overrides:
+        data = deep_merge(data, dotted_to_nested(overrides))
+    return from_mapping(Scenario, data)

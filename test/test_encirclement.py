@@ -1,0 +1,238 @@
+"""Adaptive encirclement controller (SPEC §5.1): laws, kinematic loops and the stability bound."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from target_protection.core.encirclement import encircle, phase_law, stable_k_phi_bound
+from target_protection.core.params import EncirclementParams
+from target_protection.core.phase_gaps import measure_gaps
+
+TWO_PI = 2.0 * math.pi
+DT = 0.01
+PAPER = EncirclementParams()  # r_min 0.5, k_φ 2.1, k_r 15, k_ω 1.1
+
+
+def wrapped(angle: float) -> float:
+    return (angle + math.pi) % TWO_PI - math.pi
+
+
+def paper_eq1(omega_d: float, k_phi: float, phi_i: float, phi_k: float, phi_j: float) -> float:
+    """The paper's eq. 1 literally: φ^{ki} = φ_i − φ_k, φ^{ji} = φ_i − φ_j wrapped to [−π, π]."""
+    return omega_d + k_phi * (1.0 / wrapped(phi_i - phi_k) + 1.0 / wrapped(phi_i - phi_j))
+
+
+# --- phase law -------------------------------------------------------------------------------------
+
+def test_phase_law_equals_paper_eq1_while_gaps_are_at_most_pi() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        phi_i = rng.uniform(-math.pi, math.pi)
+        d_ahead, d_behind = rng.uniform(0.1, math.pi - 1e-3, 2)
+        ours = phase_law(0.4, (d_ahead, d_behind), 2.1, 1e9, 0.05)
+        assert ours == pytest.approx(paper_eq1(0.4, 2.1, phi_i, phi_i + d_ahead, phi_i - d_behind), rel=1e-9)
+
+
+def test_paper_wrapping_flips_the_sign_beyond_pi() -> None:
+    """A far leader (d_ahead > π) reads as a close follower in eq. 1: −1/d becomes +1/(2π − d)."""
+    d_ahead, d_behind = 4.0, 1.5
+    ours = phase_law(0.0, (d_ahead, d_behind), 1.0, 1e9, 0.05)
+    paper = paper_eq1(0.0, 1.0, 0.0, d_ahead, -d_behind)
+    assert ours == pytest.approx(1 / d_behind - 1 / d_ahead)
+    assert paper == pytest.approx(1 / d_behind + 1 / (TWO_PI - d_ahead))
+    # n = 2 at its equilibrium (both gaps π): ours is continuous, eq. 1 jumps by 2/π·k_φ... twice.
+    below = phase_law(0.0, (math.pi - 1e-6, math.pi + 1e-6), 1.0, 1e9, 0.05)
+    above = phase_law(0.0, (math.pi + 1e-6, math.pi - 1e-6), 1.0, 1e9, 0.05)
+    assert abs(below - above) < 1e-5
+    jump = paper_eq1(0.0, 1.0, 0.0, math.pi + 1e-6, -(math.pi - 1e-6)) - paper_eq1(0.0, 1.0, 0.0, math.pi - 1e-6,
+                                                                                   -(math.pi + 1e-6))
+    assert abs(jump) == pytest.approx(4 / math.pi, rel=1e-4)
+
+
+def test_phase_correction_sign_guard_and_saturation() -> None:
+    omega_d = 0.5
+    assert phase_law(omega_d, (2.5, 1.5), 2.1, 3.0, 0.05) > omega_d  # more room ahead: speed up
+    assert phase_law(omega_d, (1.5, 2.5), 2.1, 3.0, 0.05) < omega_d
+    assert phase_law(omega_d, (2.0, 2.0), 2.1, 3.0, 0.05) == omega_d
+    assert phase_law(omega_d, None, 2.1, 3.0, 0.05) == omega_d
+    assert phase_law(omega_d, (1e-9, 3.0), 2.1, 3.0, 0.05) == -3.0
+    assert phase_law(omega_d, (3.0, 0.0), 2.1, 3.0, 0.05) == 3.0
+    assert phase_law(5.0, None, 2.1, 3.0, 0.05) == 3.0
+    # The guard: below it a gap counts as the guard, not as ~0.
+    assert phase_law(0.0, (0.01, 3.0), 0.01, 1e9, 0.05) == pytest.approx(0.01 * (1 / 3.0 - 1 / 0.05))
+    with pytest.raises(ValueError):
+        phase_law(0.0, (math.nan, 1.0), 2.1, 3.0, 0.05)
+
+
+# --- encircle --------------------------------------------------------------------------------------
+
+def test_stationary_target_equal_gaps_is_a_circle_at_r_min() -> None:
+    params = replace(PAPER, omega_min=0.8)
+    target = np.array([1.0, 2.0, 0.1])
+    still = np.zeros(2)
+    own = np.array([1.0 + 0.5 * math.cos(0.3), 2.0 + 0.5 * math.sin(0.3), 0.6])
+    for step in range(700):  # more than a full turn (2π/0.8 ≈ 7.9 s)
+        cmd = encircle(own, target, still, (TWO_PI / 3, TWO_PI / 3), params, DT, height=0.5)
+        assert cmd.omega == cmd.nominal_omega == 0.8
+        assert cmd.radius == params.r_min
+        assert cmd.phase == pytest.approx(wrapped(0.3 + 0.8 * DT * step), abs=1e-9)
+        assert np.linalg.norm(cmd.position[:2] - target[:2]) == pytest.approx(0.5)
+        assert cmd.position[2] == pytest.approx(0.6)
+        # Feed-forward: the circle's tangent velocity at the waypoint.
+        radial = (cmd.position[:2] - target[:2]) / 0.5
+        assert cmd.velocity == pytest.approx([-0.4 * radial[1], 0.4 * radial[0], 0.0])
+        own = cmd.position  # perfect tracking
+
+
+def test_nominal_rate_outruns_the_target() -> None:
+    v_t = np.array([0.3, -0.1])
+    cmd = encircle(np.array([0.0, 0.5, 0.5]), np.zeros(3), v_t, None, PAPER, DT, height=0.5)
+    assert cmd.nominal_omega == pytest.approx(1.1 * math.hypot(0.3, 0.1) / 0.5)
+    assert cmd.omega == cmd.nominal_omega
+    floored = encircle(np.array([0.0, 0.5, 0.5]), np.zeros(3), np.zeros(2), None,
+                       replace(PAPER, omega_min=0.2), DT, height=0.5)
+    assert floored.nominal_omega == 0.2
+
+
+def test_radius_stretches_ahead_of_a_moving_target_only() -> None:
+    v_t = np.array([0.36, 0.0])  # the paper's top speed, along +x
+    target = np.zeros(3)
+    ahead = encircle(np.array([0.5, 0.0, 0.5]), target, v_t, None, PAPER, DT, height=0.5)
+    behind = encircle(np.array([-0.5, 0.0, 0.5]), target, v_t, None, PAPER, DT, height=0.5)
+    side = encircle(np.array([0.0, 0.5, 0.5]), target, v_t, None, PAPER, DT, height=0.5)
+    next_phase = ahead.omega * DT
+    assert ahead.radius == pytest.approx(0.5 + 15.0 * 0.36 * DT * math.cos(next_phase))
+    assert ahead.radius == pytest.approx(0.554, abs=1e-3)  # SPEC §5.1: at most 0.054 m of stretch
+    assert behind.radius == 0.5
+    # At the side the next radial vector has turned (CCW) slightly behind: no stretch either.
+    assert side.radius == 0.5
+    # Waypoint: p̂ + v_t Δt + r_i u.
+    u = np.array([math.cos(next_phase), math.sin(next_phase)])
+    assert ahead.position[:2] == pytest.approx(v_t * DT + ahead.radius * u)
+
+
+def test_kappa_normalizes_the_gain_and_radius_overrides() -> None:
+    params = replace(PAPER, kappa=0.5)
+    own, target, v_t, gaps = np.array([0.5, 0.0, 0.5]), np.zeros(3), np.zeros(2), (0.5, 0.8)
+    for n in (3, 10, 30):
+        cmd = encircle(own, target, v_t, gaps, params, DT, height=0.5, n_defenders=n)
+        k_phi = 0.5 * (TWO_PI / n) ** 2
+        assert cmd.omega == pytest.approx(max(-3.0, k_phi * (1 / 0.8 - 1 / 0.5)))
+    unscaled = encircle(own, target, v_t, gaps, PAPER, DT, height=0.5, n_defenders=10)
+    assert unscaled.omega == pytest.approx(2.1 * (1 / 0.8 - 1 / 0.5))
+    collapse = encircle(own, target, np.array([0.2, 0.0]), None, PAPER, DT, height=0.0, radius=0.1)
+    assert collapse.radius == 0.1
+    assert collapse.nominal_omega == pytest.approx(1.1 * 0.2 / 0.1)
+    assert np.linalg.norm(collapse.position[:2] - np.array([0.2 * DT, 0.0])) == pytest.approx(0.1)
+    with pytest.raises(ValueError):
+        encircle(own, target, v_t, None, PAPER, DT, height=0.5, radius=0.0)
+    with pytest.raises(ValueError):
+        encircle(own, target, v_t, None, PAPER, 0.0, height=0.5)
+
+
+def track_moving_target(feed_forward: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Kinematic loop: a point Defender with a first-order position loop (τ = 0.2 s) plus, if asked,
+    the feed-forward velocity, around a target at constant 0.32 m/s. Returns the Defender's true
+    distances to the target, the commanded radii and the (unwrapped) phases."""
+    v_t = np.array([0.3, 0.1])
+    target = np.array([0.0, 0.0, 0.0])
+    own = np.array([0.0, 0.5, 0.5])
+    distances, radii, phases = [], [], []
+    for _ in range(2000):
+        cmd = encircle(own, target, v_t, None, PAPER, DT, height=0.5)
+        velocity = (cmd.position - own) / 0.2 + (cmd.velocity if feed_forward else 0.0)
+        own = own + velocity * DT
+        target = target + np.array([*v_t, 0.0]) * DT
+        distances.append(float(np.linalg.norm(own[:2] - target[:2])))
+        phases.append(cmd.phase)
+        radii.append(cmd.radius)
+    return np.array(distances), np.array(radii), np.unwrap(phases)
+
+
+def test_feed_forward_tracks_a_constant_velocity_target() -> None:
+    distances, radii, phases = track_moving_target(feed_forward=True)
+    error = np.abs(distances - radii)[300:]
+    omega_d = 1.1 * math.hypot(0.3, 0.1) / 0.5
+    print(f"radius error with feed-forward: max {error.max() * 1000:.1f} mm")
+    assert error.max() < 0.01
+    # The waypoint leads by one tick, so the loop's P-term adds ω Δt/τ to the feed-forward rate.
+    assert (phases[-1] - phases[300]) / (1700 * DT) == pytest.approx(omega_d * (1 + DT / 0.2), rel=0.01)
+    # Without it the position loop alone must carry target and tangential speed: it lags by
+    # about τ·|v_t + ω r u⊥| (≈ 0.1 m here), pulled inside and outside the circle in turn.
+    distances, radii, _ = track_moving_target(feed_forward=False)
+    lag = np.abs(distances - radii)[300:]
+    print(f"radius error without feed-forward: max {lag.max() * 1000:.1f} mm")
+    assert lag.max() > 5 * error.max() and lag.max() > 0.03
+
+
+# --- stability of the phase law (SPEC §5.1) ----------------------------------------------------------
+
+def test_stable_k_phi_bound_values() -> None:
+    assert stable_k_phi_bound(3, 0.01) == pytest.approx((TWO_PI / 3) ** 2 / 0.02)
+    assert stable_k_phi_bound(10, 0.1) == pytest.approx(1.974, abs=1e-3)  # < 2.1: the paper's gain fails
+    assert stable_k_phi_bound(10, 0.01) > 19.0
+    with pytest.raises(ValueError):
+        stable_k_phi_bound(1, 0.01)
+    with pytest.raises(ValueError):
+        stable_k_phi_bound(3, 0.0)
+
+
+def ring(n: int, k_phi: float, hold_ticks: int, seconds: float, perturbation: float, seed: int = 1,
+         omega_d: float = 0.5) -> tuple[np.ndarray, list[np.ndarray]]:
+    """n point Defenders on a unit circle, φ̇_i = ω_i integrated at 100 Hz; each one's gaps come
+    exact from measure_gaps on the true positions, refreshed every ``hold_ticks`` ticks (T_u).
+    Returns the final phases and the ahead-gap vectors at every refresh."""
+    rng = np.random.default_rng(seed)
+    phases = TWO_PI * np.arange(n) / n + perturbation * rng.standard_normal(n)
+    gaps: list[tuple[float, float]] = []
+    history = []
+    for step in range(round(seconds / DT)):
+        if step % hold_ticks == 0:
+            positions = np.c_[np.cos(phases), np.sin(phases), np.zeros(n)]
+            gaps = []
+            for ego in range(n):
+                m = measure_gaps(-positions[ego], np.delete(positions, ego, 0) - positions[ego], 0.02, 0.05)
+                assert m is not None
+                gaps.append(m.z)
+            history.append(np.array([g[0] for g in gaps]))
+        omegas = np.array([phase_law(omega_d, g, k_phi, 3.0, 0.05) for g in gaps])
+        phases = phases + omegas * DT
+    return phases, history
+
+
+@pytest.mark.parametrize("n", [3, 10])
+def test_gaps_converge_when_predicted_at_100_hz(n: int) -> None:
+    _, history = ring(n, 2.1, hold_ticks=1, seconds=20.0, perturbation=0.1)
+    assert np.abs(history[0] - TWO_PI / n).max() > math.radians(2)
+    assert np.abs(history[-1] - TWO_PI / n).max() < math.radians(0.01)
+
+
+def test_held_gaps_converge_for_three_oscillate_for_ten() -> None:
+    """T_u = 0.1 s (the paper's random walk): bound 21.9 for n = 3, 1.97 for n = 10 (k_φ = 2.1)."""
+    _, three = ring(3, 2.1, hold_ticks=10, seconds=20.0, perturbation=0.1)
+    assert np.abs(three[-1] - TWO_PI / 3).max() < math.radians(0.01)
+    _, ten = ring(10, 2.1, hold_ticks=10, seconds=30.0, perturbation=0.1)
+    late = np.array(ten[-50:]) - TWO_PI / 10  # the last 5 s
+    assert np.abs(late).max() > math.radians(10)  # a sustained oscillation, not a decay
+    alternating = late * (-1.0) ** np.arange(10)  # the unstable mode: neighbours out of step
+    assert np.abs(alternating.mean(axis=1)).min() > math.radians(3)
+    # Just below the bound the same swarm settles.
+    _, settled = ring(10, 0.9 * stable_k_phi_bound(10, 0.1), hold_ticks=10, seconds=30.0, perturbation=0.1)
+    assert np.abs(settled[-1] - TWO_PI / 10).max() < math.radians(0.01)
+
+
+def test_unstable_mode_grows_at_the_predicted_rate() -> None:
+    """Linearized, the alternating gap mode of n = 10 is multiplied by 1 − 4 k_φ T_u/D² per update."""
+    k_phi, period, spacing = 2.1, 0.1, TWO_PI / 10
+    _, history = ring(10, k_phi, hold_ticks=10, seconds=1.5, perturbation=1e-6, seed=4)
+    signs = (-1.0) ** np.arange(10)
+    mode = np.array([float(np.dot(g - spacing, signs)) for g in history])
+    factor = 1.0 - 4.0 * k_phi * period / spacing**2
+    assert factor < -1.0
+    # After a few updates the fastest mode dominates the random start.
+    assert mode[-1] / mode[-2] == pytest.approx(factor, rel=0.01)
+    assert mode[-2] / mode[-3] == pytest.approx(factor, rel=0.01)
