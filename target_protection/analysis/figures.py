@@ -15,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
 from target_protection.analysis.metrics import true_ahead_gaps, z_error
 from target_protection.analysis.runlog import ABSENT, PHASE_CODE, PHASES, FloatArray, RunLog
@@ -80,7 +81,7 @@ def _trajectory(path: Path, log: RunLog, phase: Phase, ground: bool, title: str)
     plt.close(fig)
 
 
-def _save(fig: plt.Figure, path: Path) -> None:
+def _save(fig: Figure, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -42,7 +42,7 @@ def returning_mask(log: RunLog) -> BoolArray:
     mask = np.zeros(log.phase.shape, dtype=bool)
     for i, name in enumerate(log.defenders):
         own = sorted((tr for tr in log.transitions if tr["defender"] == name), key=lambda tr: tr["t"])
-        for current, following in zip(own, [*own[1:], None]):
+        for current, following in zip(own, [*own[1:], None], strict=True):
             if current["to"] != Phase.TRANSITION.value or transition_kind(current["cause"]) != "return":
                 continue
             start = int(np.searchsorted(log.t, current["t"] - 1e-9))
@@ -57,7 +57,9 @@ def _chunks(samples: int, n: int) -> Iterator[slice]:
         yield slice(start, min(samples, start + step))
 
 
-def true_ahead_gaps(centre: FloatArray, positions: FloatArray, active: BoolArray) -> tuple[FloatArray, NDArray[np.intp]]:
+def true_ahead_gaps(
+    centre: FloatArray, positions: FloatArray, active: BoolArray
+) -> tuple[FloatArray, NDArray[np.intp]]:
     """(K, n) true CCW angle (rad) from each active Defender to its nearest-ahead active neighbour,
     around ``centre`` (K, 3), and that neighbour's index; NaN (index -1) for inactive Defenders or
     with fewer than two active."""
@@ -206,7 +208,7 @@ def _ahead_fraction(log: RunLog, phase: Phase, swarm: BoolArray, active: BoolArr
         return None
     rel = log.defender_position[swarm][..., :2] - centre[:, None, :2]
     forward = rel[..., 0] * np.cos(heading)[:, None] + rel[..., 1] * np.sin(heading)[:, None]
-    ahead = ((forward > 0.0) & active[swarm]).any(axis=1)
+    ahead: BoolArray = np.asarray(((forward > 0.0) & active[swarm]).any(axis=1))
     return float(np.mean(ahead[moving]))
 
 
@@ -237,7 +239,7 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
         "wall_time_s": wall if math.isfinite(wall) else None,
         "realtime_factor": sim_time / wall if math.isfinite(wall) and wall > 0 else None,
         "consistency": {
-            "updates": int(len(consistency)),
+            "updates": len(consistency),
             "nees_mean": _mean(consistency[:, 2]) if len(consistency) else None,
             "nis_mean": _mean(consistency[:, 3]) if len(consistency) else None,
         },

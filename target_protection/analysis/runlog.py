@@ -77,7 +77,7 @@ def allocate(scenario: str, seed: int, defenders: list[str], samples: int, dt: f
         scenario=scenario,
         seed=seed,
         defenders=list(defenders),
-        t=np.arange(samples) * dt,
+        t=np.arange(samples, dtype=np.float64) * dt,
         ground_position=nan(samples, 3),
         ground_heading=nan(samples),
         ground_speed=nan(samples),

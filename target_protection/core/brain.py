@@ -126,9 +126,8 @@ class DefenderBrain:
         if centre_rel is not None and len(friendlies_rel) == 0:
             self.gap_filter.reset()  # alone on the circle: no gaps to hold on to
         elif centre_rel is not None:
-            gaps = measure_gaps(
-                centre_rel, friendlies_rel, self.params.phase_filter.measurement_std, self.params.phase_filter.min_radius
-            )
+            gap_params = self.params.phase_filter
+            gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius)
             if gaps is not None:
                 self.gap_filter.update(gaps)
         self.flocking.observe(scan.stamp, friendlies_rel)
@@ -256,7 +255,8 @@ class DefenderBrain:
             goal = ground if returning else intruder
             if goal is None:
                 return None
-            height = self.params.encirclement.height_over_ground if returning else self.params.encirclement.height_over_intruder
+            enc = self.params.encirclement
+            height = enc.height_over_ground if returning else enc.height_over_intruder
             goal_point = goal.position + np.array([0.0, 0.0, height])
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
             flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)

@@ -119,30 +119,41 @@ class EncirclementParams:
 
 @dataclass(frozen=True)
 class FlockingParams:
-    """Olfati-Saber (2006) flocking, Algorithm 2 (SPEC §5.2). Distances m, speeds m/s."""
+    """Olfati-Saber (2006) flocking, Algorithm 2 (SPEC §5.2). Distances m, speeds m/s.
 
-    spacing: float = 0.7  # d: desired inter-Defender distance (≥ 0.5 m separation)
+    Defaults measured in closed loop with σ = 0.02 m noise (test_flocking): 10 Defenders keep ≥ 0.6 m
+    apart with these, 0.16 m with spacing 0.7 / c1α 3 / c2α 2.
+    """
+
+    spacing: float = 0.85  # d: desired inter-Defender distance (≥ 0.5 m separation)
     interaction_ratio: float = 1.2  # r = ratio·d: interaction range
     sigma_epsilon: float = 0.1  # σ-norm parameter ε
     bump_h: float = 0.2  # bump function plateau h ∈ (0, 1)
     action_a: float = 5.0  # φ's a (0 < a ≤ b)
     action_b: float = 5.0
-    c1_alpha: float = 3.0  # gradient gain among Defenders
-    c2_alpha: float = 2.0  # velocity consensus gain (2√c1 for critical damping)
+    c1_alpha: float = 4.0  # gradient gain among Defenders
+    c2_alpha: float = 1.5  # velocity consensus gain
     c1_gamma: float = 1.0  # navigational feedback position gain toward the target
     c2_gamma: float = 1.5  # navigational feedback velocity gain
     max_speed: float = 1.0
     arrival_factor: float = 1.5  # leave TRANSITION within arrival_factor·r_min of Target 2
+    association_gate: float = 0.2  # m: label-free scan-to-scan matching gate for neighbour velocities
+    velocity_gain: float = 0.4  # weight of a new raw velocity difference in a neighbour's smoothed velocity
+    max_velocity_lead: float = 0.5  # m/s: the integrated set-point stays within this of the measured velocity
+    response_time: float = 0.14  # s: acceleration feed-forward ≈ 1/(2ζω_n) of the low-level position loop
 
     def validate(self) -> None:
         for key in ("spacing", "sigma_epsilon", "action_a", "action_b", "c1_alpha", "c2_alpha",
-                    "c1_gamma", "c2_gamma", "max_speed", "arrival_factor"):
+                    "c1_gamma", "c2_gamma", "max_speed", "arrival_factor", "association_gate",
+                    "max_velocity_lead"):
             require_positive(key, getattr(self, key))
         if self.interaction_ratio <= 1.0:
             raise ParameterError("interaction_ratio", "must be > 1")
         require_range("bump_h", self.bump_h, 1e-6, 1.0 - 1e-6)
         if self.action_a > self.action_b:
             raise ParameterError("action_a", "must be <= action_b")
+        require_range("velocity_gain", self.velocity_gain, 1e-6, 1.0)
+        require_non_negative("response_time", self.response_time)
 
 
 @dataclass(frozen=True)

@@ -94,7 +94,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "", base: 
             changes[name] = tuple(value)
         else:
             changes[name] = value
-    result = replace(default, **changes)
+    result = replace(default, **changes)  # type: ignore[type-var]
     validate = getattr(result, "validate", None)
     if validate is not None:
         try:

@@ -1,0 +1,357 @@
+"""Olfati-Saber (2006) flocking, Algorithm 2: an α-lattice with γ-agent navigational feedback (SPEC §5.2).
+
+One Defender flies TRANSITION with this law toward a goal point (Target 2's estimate at the encirclement
+height, or Target 1 on the way back). Everything is in the Defender's own ``odom`` frame: relative positions
+``R m`` (m), velocities (m/s), accelerations (m/s²).
+
+The control of agent i is Olfati-Saber's Algorithm 2 (eq. 59 with the γ-agent feedback of eq. 24)::
+
+    u_i = c1α Σ_j φ_α(‖q_j − q_i‖_σ) n_ij + c2α Σ_j a_ij (p_j − p_i) − c1γ σ₁(q_i − q_r) − c2γ (p_i − p_r)
+
+with the σ-norm ‖z‖_σ = (√(1 + ε‖z‖²) − 1)/ε, n_ij = σ_ε(q_j − q_i) = (q_j − q_i)/√(1 + ε‖q_j − q_i‖²),
+the bump function ρ_h, the action function φ_α(z) = ρ_h(z/r_α) φ(z − d_α),
+φ(z) = ½[(a + b) σ₁(z + c) + (a − b)], c = |a − b|/√(4ab), adjacency a_ij = ρ_h(‖q_j − q_i‖_σ / r_α),
+r_α = ‖r‖_σ, d_α = ‖d‖_σ, and σ₁(z) = z/√(1 + ‖z‖²) (scalar in φ, vector in the γ term).
+The gradient term is −c1α ∇_{q_i} Σ_j ψ_α(‖q_j − q_i‖_σ) with ψ_α(z) = ∫_{d_α}^z φ_α(s) ds.
+
+Decisions (ours, beyond the paper):
+
+* **Planar lattice.** The α-terms (gradient and velocity consensus) act on the horizontal components only;
+  the vertical axis is driven by the γ feedback alone. The flock flies at the goal's altitude: a 3-D lattice
+  around the goal point would push some Defenders below it, toward the floor. Horizontal separation bounds
+  the 3-D separation from below, so the 0.5 m guarantee is kept.
+* **Neighbour velocities without labels or communication.** The consensus term needs p_j. Between
+  consecutive scans the seen points are associated label-free: each track is predicted to the new stamp
+  (with its velocity estimate, minus the Defender's own displacement integrated from the odometry velocities
+  given to :meth:`Flocking.command`), then pairs are taken greedily by increasing distance inside a gate
+  (``association_gate``, m; neighbours are ≥ 0.5 m apart, predictions move < 0.1 m per scan). A matched
+  neighbour gets a velocity estimate in ``odom`` (the raw difference on its first match, then an exponential
+  smoothing of the raw differences with weight ``velocity_gain``: σ ≈ 0.09 m/s per axis at σ = 0.02 m,
+  10 Hz). An unmatched one is assumed to move with the Defender: no consensus term, relative position held.
+  Only the points of the latest scan are neighbours; one no longer seen is dropped at once. Without the
+  consensus the lattice modes are damped by c2γ alone, which the vehicle's lag erodes as the lattice
+  stiffens; with it the damping of every mode grows with its stiffness.
+* **Between scans** (10 Hz scans, 100 Hz commands) a tracked neighbour's relative position is propagated
+  with its velocity and the Defender's own displacement, so that the lattice does not act on data up to
+  0.1 s old (at the lattice's stiffness that staleness pumps energy into the flock).
+* **Velocity set-point.** The brain sends a waypoint p + v dt with the velocity feed-forward v to a position
+  loop that tracks velocity with a lag (≈ 1/(2ζω_n) = 0.14 s for the default vehicle). Re-integrating u over
+  one control period from the *measured* velocity would realize only dt/0.14 ≈ 7 % of u. So the set-point
+  integrates u from the previous set-point (Olfati-Saber's double integrator), seeded from the measured
+  velocity at the first command after :meth:`Flocking.reset`, kept within ``max_velocity_lead`` of the
+  measured velocity (anti-windup when the vehicle cannot follow) and saturated at ``max_speed``; the command
+  adds the acceleration feed-forward ``response_time·u``, which cancels the loop's first-order lag (a
+  mismatched value degrades gracefully: see the tests).
+
+**Tuning.** At sub-metre spacings the σ-norm is ≈ ‖z‖²/2, so φ works in its linear range and the pair force
+is ≈ c1α (a+b)/2 ρ_h (‖z‖² − d²)/2 ‖z‖: bounded, strongest near d/√3. Every Defender is pulled toward the
+same goal point (up to c1γ), which compresses the lattice; the repulsion must carry that load above 0.5 m.
+Spacing d = 0.85 m (repulsion peak ≈ 0.49 m), c1α = 4 and c2α = 1.5 (with a = b = 5, h = 0.2, ε = 0.1,
+c1γ = 1, c2γ = 1.5) keep 3- and 10-Defender flocks ≥ 0.6 m apart from 0.6 m starts with σ = 0.02 m noise;
+with d = 0.7 m, c1α = 3, c2α = 2 a 10-Defender flock compresses to 0.16 m. The three settle into an
+equilateral triangle of side 0.806 m (or, after a head-on approach, a line at the lattice spacing).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from target_protection.core.params import FlockingParams
+from target_protection.core.types import Counters, Vector
+
+MAX_SCAN_GAP_S = 0.5  # s: scans further apart than this are not associated (velocities restart)
+SCALAR_MAX_NEIGHBOURS = 40  # up to this many neighbours the per-tick α-terms run on plain floats (faster)
+
+
+class FlockingCommand(NamedTuple):
+    """Output of one flocking step, in ``odom``."""
+
+    velocity: Vector  # (3,) commanded velocity, m/s (saturated at max_speed)
+    acceleration: Vector  # (3,) the Olfati-Saber control u_i, m/s²
+
+
+def sigma_norm(z: Vector, epsilon: float) -> Vector:
+    """σ-norm ‖z‖_σ = (√(1 + ε‖z‖²) − 1)/ε of each row of ``z`` (..., m); ε in 1/m, result in m."""
+    squared = np.sum(np.asarray(z, dtype=float) ** 2, axis=-1)
+    return np.asarray((np.sqrt(1.0 + epsilon * squared) - 1.0) / epsilon, dtype=float)
+
+
+def sigma_gradient(z: Vector, epsilon: float) -> Vector:
+    """σ_ε(z) = z/√(1 + ε‖z‖²), the gradient of the σ-norm, row-wise (dimensionless)."""
+    z = np.asarray(z, dtype=float)
+    squared = np.sum(z**2, axis=-1, keepdims=True)
+    return np.asarray(z / np.sqrt(1.0 + epsilon * squared), dtype=float)
+
+
+def bump(z: Vector, h: float) -> Vector:
+    """Bump function ρ_h: 1 on [0, h), ½[1 + cos(π (z − h)/(1 − h))] on [h, 1], 0 beyond 1."""
+    z = np.asarray(z, dtype=float)
+    ramp = 0.5 * (1.0 + np.cos(math.pi * (z - h) / (1.0 - h)))
+    return np.asarray(np.where(z < h, 1.0, np.where(z <= 1.0, ramp, 0.0)), dtype=float)
+
+
+def action(z: Vector, a: float, b: float) -> Vector:
+    """Uneven sigmoid φ(z) = ½[(a + b) σ₁(z + c) + (a − b)], c = |a − b|/√(4ab), so that φ(0) = 0."""
+    c = abs(a - b) / math.sqrt(4.0 * a * b)
+    w = np.asarray(z, dtype=float) + c
+    return np.asarray(0.5 * ((a + b) * w / np.sqrt(1.0 + w * w) + (a - b)), dtype=float)
+
+
+class Lattice(NamedTuple):
+    """Constants of the α-lattice derived once from :class:`FlockingParams` (σ-norm values in m)."""
+
+    epsilon: float
+    h: float
+    a: float
+    b: float
+    c: float
+    r_alpha: float  # ‖r‖_σ
+    d_alpha: float  # ‖d‖_σ
+    range_squared: float  # r², m²: beyond this a neighbour contributes nothing
+    c1: float  # c1α, 1/s²
+    c2: float  # c2α, 1/s
+
+    @classmethod
+    def from_params(cls, params: FlockingParams) -> Lattice:
+        epsilon = params.sigma_epsilon
+        interaction = params.interaction_ratio * params.spacing
+        return cls(
+            epsilon=epsilon,
+            h=params.bump_h,
+            a=params.action_a,
+            b=params.action_b,
+            c=abs(params.action_a - params.action_b) / math.sqrt(4.0 * params.action_a * params.action_b),
+            r_alpha=(math.sqrt(1.0 + epsilon * interaction**2) - 1.0) / epsilon,
+            d_alpha=(math.sqrt(1.0 + epsilon * params.spacing**2) - 1.0) / epsilon,
+            range_squared=interaction**2,
+            c1=params.c1_alpha,
+            c2=params.c2_alpha,
+        )
+
+    def phi_alpha(self, z: Vector) -> Vector:
+        """Action function φ_α(z) = ρ_h(z/r_α) φ(z − d_α) of σ-norm distances ``z`` (m); > 0 attracts."""
+        z = np.asarray(z, dtype=float)
+        return np.asarray(bump(z / self.r_alpha, self.h) * action(z - self.d_alpha, self.a, self.b), dtype=float)
+
+    def adjacency(self, rel: Vector) -> Vector:
+        """a_ij = ρ_h(‖q_j − q_i‖_σ / r_α) of relative positions ``rel`` (k, m), m."""
+        return bump(sigma_norm(rel, self.epsilon) / self.r_alpha, self.h)
+
+    def alpha_terms(self, rel: Vector, rel_velocity: Vector) -> Vector:
+        """α-part of u_i, vectorized over neighbours: c1α Σ φ_α(‖q_j − q_i‖_σ) n_ij + c2α Σ a_ij (p_j − p_i).
+
+        rel: (k, m) q_j − q_i, m. rel_velocity: (k, m) p_j − p_i, m/s (a zero row adds no consensus).
+        Returns (m,), m/s².
+        """
+        rel = np.asarray(rel, dtype=float)
+        squared = np.sum(rel * rel, axis=1)
+        root = np.sqrt(1.0 + self.epsilon * squared)
+        distance = (root - 1.0) / self.epsilon
+        weight = bump(distance / self.r_alpha, self.h)
+        gradient = weight * action(distance - self.d_alpha, self.a, self.b) / root
+        return np.asarray(self.c1 * (gradient @ rel) + self.c2 * (weight @ np.asarray(rel_velocity, float)), float)
+
+
+class Flocking:
+    """Olfati-Saber flocking of one Defender toward a moving goal, from its own scans and odometry.
+
+    Call :meth:`reset` on entering TRANSITION, :meth:`observe` at every sensor scan and :meth:`command` at
+    every control tick (within a tick, observe first). Keyword arguments are the tracker and set-point
+    settings described in the module docstring. ``counters`` counts refused inputs: ``non_finite`` (scan
+    rows) and ``out_of_order`` (a scan not newer than the previous one).
+    """
+
+    def __init__(self, params: FlockingParams) -> None:
+        params.validate()
+        self.params = params
+        self.lattice = Lattice.from_params(params)
+        self._gate = params.association_gate
+        self._velocity_gain = params.velocity_gain
+        self._max_lead = params.max_velocity_lead
+        self._response_time = params.response_time
+        self.counters = Counters()
+        self._stamp = -math.inf
+        # Neighbours of the latest scan: horizontal relative positions at its stamp (k, 2), m; their
+        # velocities in odom (k, 2), m/s; whether the velocity is known (k,). ``_rows`` mirrors them as floats
+        # for the scalar path (empty when there are more than SCALAR_MAX_NEIGHBOURS).
+        self._positions = np.zeros((0, 2))
+        self._velocities = np.zeros((0, 2))
+        self._known = np.zeros(0, dtype=bool)
+        self._rows: list[tuple[float, float, float, float, bool]] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new flight: forget the velocity set-point and the neighbours' velocities.
+
+        The latest scan's neighbours are kept as untracked points (their positions are current).
+        """
+        self._velocities = np.zeros_like(self._positions)
+        self._known = np.zeros(self._positions.shape[0], dtype=bool)
+        self._rows = self._float_rows()
+        # Own horizontal displacement (m) and time (s) accumulated by command() since the latest scan.
+        self._shift_x = 0.0
+        self._shift_y = 0.0
+        self._elapsed = 0.0
+        self._reference: tuple[float, float, float] | None = None
+
+    @property
+    def neighbour_count(self) -> int:
+        """Neighbours of the latest scan."""
+        return int(self._positions.shape[0])
+
+    def neighbour_velocities(self) -> Vector:
+        """(k, 2) estimated horizontal velocities (``odom``, m/s) of the latest scan's neighbours, in the
+        scan's order; NaN rows where unknown."""
+        out = self._velocities.copy()
+        out[~self._known] = np.nan
+        return out
+
+    def observe(self, stamp: float, neighbours_rel: Vector) -> None:
+        """Take one scan's relative positions of the seen Defenders.
+
+        stamp: capture time, s. neighbours_rel: (k, 3) q_j − q_i in the ``odom`` orientation (R m), m,
+        unlabelled. Non-finite rows are dropped and counted; a scan not newer than the previous is refused.
+        """
+        if not stamp > self._stamp:
+            self.counters.add("out_of_order")
+            return
+        points = np.asarray(neighbours_rel, dtype=float).reshape(-1, 3)
+        finite = np.isfinite(points).all(axis=1)
+        if not finite.all():
+            self.counters.add("non_finite", int(np.count_nonzero(~finite)))
+            points = points[finite]
+        measured = np.ascontiguousarray(points[:, :2])
+        interval = stamp - self._stamp
+        velocities = np.zeros_like(measured)
+        known = np.zeros(measured.shape[0], dtype=bool)
+        # Associate only with a recent scan, and only if command() integrated our motion over most of the gap.
+        if self._positions.shape[0] and measured.shape[0] and interval <= MAX_SCAN_GAP_S \
+                and self._elapsed >= 0.5 * interval:
+            shift = np.array([self._shift_x, self._shift_y]) * (interval / self._elapsed)
+            carried = np.where(self._known[:, None], self._velocities * interval, shift)
+            predicted = self._positions + carried - shift
+            for new, old in _greedy_pairs(measured, predicted, self._gate):
+                raw = (measured[new] - self._positions[old] + shift) / interval
+                if self._known[old]:
+                    raw = self._velocities[old] + self._velocity_gain * (raw - self._velocities[old])
+                velocities[new] = raw
+                known[new] = True
+        self._stamp = stamp
+        self._positions = measured
+        self._velocities = velocities
+        self._known = known
+        self._rows = self._float_rows()
+        self._shift_x = self._shift_y = 0.0
+        self._elapsed = 0.0
+
+    def command(self, dt: float, own_velocity: Vector, goal_rel: Vector, goal_velocity: Vector) -> FlockingCommand:
+        """One control step: Olfati-Saber's u_i and the velocity set-point that integrates it over ``dt``.
+
+        dt: control period, s. own_velocity: (3,) measured velocity in ``odom``, m/s. goal_rel: (3,) goal
+        point minus own position in ``odom``, m. goal_velocity: (3,) goal velocity in ``odom``, m/s.
+        """
+        p = self.params
+        vx, vy, vz = float(own_velocity[0]), float(own_velocity[1]), float(own_velocity[2])
+        scalar = bool(self._rows) or not self._positions.shape[0]
+        ax, ay = self._alpha_scalar(vx, vy) if scalar else self._alpha_vector(vx, vy)
+        # γ-agent feedback, q_i − q_r = −goal_rel.
+        ex, ey, ez = -float(goal_rel[0]), -float(goal_rel[1]), -float(goal_rel[2])
+        pull = p.c1_gamma / math.sqrt(1.0 + ex * ex + ey * ey + ez * ez)
+        ux = ax - pull * ex - p.c2_gamma * (vx - float(goal_velocity[0]))
+        uy = ay - pull * ey - p.c2_gamma * (vy - float(goal_velocity[1]))
+        uz = -pull * ez - p.c2_gamma * (vz - float(goal_velocity[2]))
+
+        rx, ry, rz = self._reference if self._reference is not None else (vx, vy, vz)
+        rx, ry, rz = _leash(rx + ux * dt, ry + uy * dt, rz + uz * dt, vx, vy, vz, self._max_lead)
+        rx, ry, rz = _saturate(rx, ry, rz, p.max_speed)
+        self._reference = (rx, ry, rz)
+        T = self._response_time
+        cx, cy, cz = _saturate(rx + T * ux, ry + T * uy, rz + T * uz, p.max_speed)
+
+        self._shift_x += vx * dt
+        self._shift_y += vy * dt
+        self._elapsed += dt
+        return FlockingCommand(np.array([cx, cy, cz]), np.array([ux, uy, uz]))
+
+    def _float_rows(self) -> list[tuple[float, float, float, float, bool]]:
+        if self._positions.shape[0] > SCALAR_MAX_NEIGHBOURS:
+            return []
+        return [
+            (float(q[0]), float(q[1]), float(v[0]), float(v[1]), bool(k))
+            for q, v, k in zip(self._positions, self._velocities, self._known, strict=True)
+        ]
+
+    def _alpha_scalar(self, vx: float, vy: float) -> tuple[float, float]:
+        """α-terms on plain floats (few neighbours), positions propagated to now; m/s²."""
+        lat = self.lattice
+        elapsed, sx, sy = self._elapsed, self._shift_x, self._shift_y
+        gx = gy = cx = cy = 0.0
+        for px, py, nvx, nvy, known in self._rows:
+            if known:
+                qx, qy = px + nvx * elapsed - sx, py + nvy * elapsed - sy
+            else:
+                qx, qy = px, py
+            squared = qx * qx + qy * qy
+            if squared >= lat.range_squared:
+                continue
+            root = math.sqrt(1.0 + lat.epsilon * squared)
+            z = (root - 1.0) / lat.epsilon
+            ratio = z / lat.r_alpha
+            weight = 1.0 if ratio < lat.h else 0.5 * (1.0 + math.cos(math.pi * (ratio - lat.h) / (1.0 - lat.h)))
+            w = z - lat.d_alpha + lat.c
+            force = weight * 0.5 * ((lat.a + lat.b) * w / math.sqrt(1.0 + w * w) + (lat.a - lat.b)) / root
+            gx += force * qx
+            gy += force * qy
+            if known:
+                cx += weight * (nvx - vx)
+                cy += weight * (nvy - vy)
+        return lat.c1 * gx + lat.c2 * cx, lat.c1 * gy + lat.c2 * cy
+
+    def _alpha_vector(self, vx: float, vy: float) -> tuple[float, float]:
+        """α-terms vectorized over many neighbours; m/s²."""
+        known = self._known[:, None]
+        shift = np.array([self._shift_x, self._shift_y])
+        rel = np.where(known, self._positions + self._velocities * self._elapsed - shift, self._positions)
+        rel_velocity = np.where(known, self._velocities - np.array([vx, vy]), 0.0)
+        total = self.lattice.alpha_terms(rel, rel_velocity)
+        return float(total[0]), float(total[1])
+
+
+def _leash(x: float, y: float, z: float, vx: float, vy: float, vz: float, limit: float) -> tuple[float, float, float]:
+    """(x, y, z) moved to within ``limit`` of (vx, vy, vz)."""
+    lx, ly, lz = x - vx, y - vy, z - vz
+    lead = math.sqrt(lx * lx + ly * ly + lz * lz)
+    if lead <= limit:
+        return x, y, z
+    shrink = limit / lead
+    return vx + lx * shrink, vy + ly * shrink, vz + lz * shrink
+
+
+def _saturate(x: float, y: float, z: float, limit: float) -> tuple[float, float, float]:
+    """(x, y, z) scaled down to norm ``limit`` if longer."""
+    norm = math.sqrt(x * x + y * y + z * z)
+    if norm <= limit:
+        return x, y, z
+    shrink = limit / norm
+    return x * shrink, y * shrink, z * shrink
+
+
+def _greedy_pairs(measured: Vector, predicted: Vector, gate: float) -> list[tuple[int, int]]:
+    """Label-free association: (new, old) pairs by increasing distance, each point used once, within gate."""
+    difference = measured[:, None, :] - predicted[None, :, :]
+    distance = np.sqrt(np.sum(difference * difference, axis=2))
+    new_index, old_index = np.nonzero(distance <= gate)
+    order = np.argsort(distance[new_index, old_index], kind="stable")
+    used_new: set[int] = set()
+    used_old: set[int] = set()
+    pairs: list[tuple[int, int]] = []
+    for position in order:
+        new, old = int(new_index[position]), int(old_index[position])
+        if new not in used_new and old not in used_old:
+            used_new.add(new)
+            used_old.add(old)
+            pairs.append((new, old))
+    return pairs

@@ -1,0 +1,112 @@
+"""The Defender brain: decentralized by construction, and blind to its odometry frame's placement."""
+
+from __future__ import annotations
+
+import ast
+import inspect
+import math
+from pathlib import Path
+from typing import get_type_hints
+
+import numpy as np
+import pytest
+
+import target_protection.core as core
+from target_protection.core.brain import DefenderBrain
+from target_protection.core.params import DefenderParams
+from target_protection.core.types import Odometry, Phase, SensorScan
+from target_protection.sim.scenario import load_scenario
+from target_protection.sim.world import World
+
+CORE_DIR = Path(core.__file__).parent
+
+
+def test_brain_inputs_are_only_own_odometry_and_own_scans() -> None:
+    """Every public input method takes only own odometry, own relative scans or a time."""
+    allowed = {Odometry, SensorScan, float}
+    for name, method in inspect.getmembers(DefenderBrain, inspect.isfunction):
+        if name.startswith("_"):
+            continue
+        hints = get_type_hints(method)
+        hints.pop("return", None)
+        assert set(hints.values()) <= allowed, f"DefenderBrain.{name} takes {hints}"
+
+
+def test_core_imports_no_ros_no_simulator_and_no_clock() -> None:
+    forbidden_modules = ("rclpy", "target_protection.sim", "target_protection.analysis", "target_protection.ros",
+                         "time", "datetime")
+    for path in CORE_DIR.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for module in names:
+                assert not module.startswith(forbidden_modules), f"{path.name} imports {module}"
+
+
+def _transform_odometry(odometry: Odometry, yaw: float, shift: np.ndarray) -> Odometry:
+    c, s = math.cos(yaw), math.sin(yaw)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return Odometry(odometry.stamp, Rz @ odometry.position + shift, Rz @ odometry.rotation, Rz @ odometry.velocity)
+
+
+def test_commands_follow_a_moved_odometry_frame() -> None:
+    """The same experience in an odometry frame yawed by 1.1 rad and shifted by (3, -2, 0.4) m gives
+    the correspondingly transformed commands (the brain has no preferred frame)."""
+    scenario = load_scenario("paper")
+    world = World(scenario, seed=3)
+    name = world.defender_names[0]
+    yaw, shift = 1.1, np.array([3.0, -2.0, 0.4])
+    c, s = math.cos(yaw), math.sin(yaw)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    original, moved = DefenderBrain(scenario.defender), DefenderBrain(scenario.defender)
+    compared = 0
+    for _ in range(800):  # 8 s: takeoff and encirclement
+        odometry = world.odometry(name)
+        scans = world.scans(name)
+        original.on_odometry(odometry)
+        moved.on_odometry(_transform_odometry(odometry, yaw, shift))
+        for scan in scans:
+            original.on_scan(scan)
+            moved.on_scan(scan)
+        a, b = original.step(world.t), moved.step(world.t)
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            np.testing.assert_allclose(b.position, Rz @ a.position + shift, atol=1e-6)
+            np.testing.assert_allclose(b.velocity, Rz @ a.velocity, atol=1e-6)
+            compared += 1
+        assert original.phase == moved.phase
+        world.step({name: a} if a is not None else {})
+    assert compared > 700
+    assert original.phase is Phase.PHASE1
+
+
+def test_bad_inputs_are_counted_not_used() -> None:
+    brain = DefenderBrain(DefenderParams())
+    eye = np.eye(3)
+    brain.on_odometry(Odometry(1.0, np.zeros(3), eye, np.zeros(3)))
+    brain.on_odometry(Odometry(0.5, np.zeros(3), eye, np.zeros(3)))  # out of order
+    brain.on_odometry(Odometry(1.01, np.array([np.nan, 0, 0]), eye, np.zeros(3)))
+    brain.on_scan(SensorScan(1.0, np.array([np.inf, 0.0, 0.0]), None, np.zeros((0, 3))))
+    brain.on_scan(SensorScan(5.0, np.array([1.0, 0.0, 0.0]), None, np.zeros((0, 3))))  # from the future
+    brain.on_scan(SensorScan(1.0, np.array([1.0, 0.0, -0.5]), None, np.array([[np.nan, 0.0, 0.0]])))
+    assert brain.counters["odometry_out_of_order"] == 1
+    assert brain.counters["odometry_non_finite"] == 1
+    assert brain.counters["target_ground_non_finite"] == 1
+    assert brain.counters["scan_from_future"] == 1
+    assert brain.counters["friendly_non_finite"] == 1
+    assert brain.ground.initialized
+    np.testing.assert_allclose(brain.ground.estimate().position, [1.0, 0.0, -0.5], atol=1e-9)
+
+
+def test_invalid_parameters_are_refused() -> None:
+    from dataclasses import replace
+
+    from target_protection.core.validation import ParameterError
+
+    params = DefenderParams()
+    with pytest.raises(ParameterError, match=r"encirclement\.k_phi"):
+        DefenderBrain(replace(params, encirclement=replace(params.encirclement, k_phi=-1.0)))
