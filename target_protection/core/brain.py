@@ -33,7 +33,7 @@ from target_protection.core.flocking import Flocking
 from target_protection.core.liekf import TargetLIEKF, UpdateResult
 from target_protection.core.mission import MissionInputs, PhaseManager
 from target_protection.core.params import DefenderParams
-from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps
+from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps, own_angular_rate
 from target_protection.core.types import Command, Counters, Odometry, Phase, SensorScan, TargetEstimate, Vector
 
 _ODOMETRY_HISTORY_S = 1.0  # odometry kept to place delayed scans at their capture pose
@@ -143,9 +143,11 @@ class DefenderBrain:
         dt = self.params.dt
         self.ground.predict(t)
         self.intruder.predict(t)
-        if self.gap_filter.initialized:
-            self.gap_filter.predict(dt, self._own_rate, self._nominal_rate)
         ground, intruder = self._estimates()
+        if self.gap_filter.initialized:
+            centre = ground if _ENCIRCLED.get(self.mission.phase) == "ground" else intruder
+            own_rate = own_angular_rate(own, centre, self._own_rate, self.params.phase_filter.min_radius)
+            self.gap_filter.predict(dt, own_rate, self._nominal_rate)
         self._advance_mission(t, False, None, own.position, ground, intruder)
         command = self._command(t, own, ground, intruder)
         if command is not None:
@@ -257,7 +259,13 @@ class DefenderBrain:
                 return None
             enc = self.params.encirclement
             height = enc.height_over_ground if returning else enc.height_over_intruder
-            goal_point = goal.position + np.array([0.0, 0.0, height])
+            # Navigational feedback toward this Defender's own point of the r_min circle (its current
+            # bearing from the target), not the centre: Defenders arriving from one side then spread
+            # around the circle instead of queueing behind the first one in the α-lattice.
+            offset = own.position[:2] - goal.position[:2]
+            distance = math.hypot(offset[0], offset[1])
+            rim = offset * (enc.r_min / distance) if distance > 1e-6 else np.zeros(2)
+            goal_point = np.array([goal.position[0] + rim[0], goal.position[1] + rim[1], goal.position[2] + height])
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
             flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)
             return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity)
