@@ -1,0 +1,706 @@
+"""Left-invariant EKF of a target on SE(2) × R³ (SPEC §3), in the Defender's own ``odom`` frame.
+
+State: planar pose X = (R(θ), p) ∈ SE(2) of the target in ``odom`` (m, rad), yaw rate ω (rad/s),
+forward speed v ≥ 0 (m/s) and ground height z_g (m, ``odom`` z of the tracked point).
+Error state (true minus estimate, body frame of the estimate):
+ξ = [log(X̂⁻¹X)^∨; ω − ω̂; v − v̂; z_g − ẑ_g], corrected by X̂ ← X̂ exp(δ_{0:3}^), the rest additive.
+
+Discretization (exact for the constant A between two updates):
+* mean: the exact SE(2) exponential of the body twist (v̂ dt, 0, ω̂ dt);
+* Φ = exp(A dt) and Q_d = ∫₀^dt exp(Aτ) Q_c exp(Aτ)ᵀ dτ (the Van Loan integral) both in closed form,
+  entries dt^k g(ω̂ dt) with Taylor series where the closed forms cancel (see :func:`discretize`);
+  Q_c = diag(process_std²): x, y in m²/s, θ in rad²/s, ω in rad²/s³, v in m²/s³, z_g in m²/s;
+  Q_d then carries the units of ξ's entries squared (m², rad², rad²/s², m²/s², m²).
+
+Measurement: a virtual global position y = R_i m + p_i (m, ``odom``) with covariance N = R_i N_r R_iᵀ;
+innovation z = [R̂ᵀ(y_xy − p̂); y_z − ẑ_g], H = rows (0, 1, 5) of I₆, S = H P Hᵀ + T N Tᵀ with
+T = blockdiag(R̂ᵀ, 1); Joseph-form covariance update.
+
+Decisions beyond the paper (evidence: Monte Carlo on tuning seeds >= 1000, SPEC §7 Target 1):
+* Initialization. One fix carries no heading: the track starts *held* (as if stopped) with its
+  heading unresolved (θ̂ = 0, σ_θ = initial_std[2]); heading, speed and position come from the
+  first displacement, when the motion test below fires. This keeps the filter equivariant under a
+  change of ``odom`` frame and avoids the v̂ ≥ 0 dead-lock of a heading off by more than 90° (v̂
+  would be clamped at 0 and the heading never corrected).
+* ZUPT. Enter when v̂ < zupt_enter_speed after an update. While held: v̂ = 0 and decoupled (the
+  held model is a static point), ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std (the in-place
+  rotation rate, then held constant), position process noise scaled by zupt_position_noise_scale,
+  heading noise active. Leave when the newest fixes are displaced from the held position, or
+  their fitted velocity is significant (χ²(2) tests robust to a lone outlier; see
+  :meth:`TargetLIEKF._leave_hold_if_moving`), restarting position, speed, yaw rate and, when
+  needed, heading from a line fitted to the recent fixes. A test on v̂ cannot see a restart (v̂
+  is clamped at every held update, and a target that turned in place drives off sideways or
+  backwards relative to θ̂). A tight pin (the SPEC's 0.01 rad/s)
+  is overconfident whenever the target turns in place or still turns while it stops.
+* Delayed measurements. The posterior after every measurement of the last max_lag_s is kept; a
+  late one is processed at its stamp and the later ones re-applied. Between two updates the state
+  is a deterministic function of the last posterior and the elapsed time (A is constant), so this
+  reproduces in-order processing to rounding. Counters record each measurement's outcome when it
+  arrives (re-applications are not counted again).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from typing import NamedTuple
+
+import numpy as np
+from scipy.stats import chi2
+
+from target_protection.core.params import TargetFilterParams
+from target_protection.core.se2 import between_se2, exp_se2, log_se2, wrap_angle
+from target_protection.core.types import Counters, TargetEstimate, Vector
+
+_MEAS = [0, 1, 5]  # H: rows x, y, z_g of I₆
+_EYE6 = np.eye(6)
+_H = _EYE6[_MEAS]
+
+
+class UpdateResult(NamedTuple):
+    """Outcome of one :meth:`TargetLIEKF.update`.
+
+    nis: normalized innovation squared (3 dof), NaN when not computed; reason: None if accepted,
+    else ``"non_finite"``, ``"bad_covariance"``, ``"too_old"``, ``"before_init"``, ``"future"`` or
+    ``"gated"``; reinitialized: the measurement restarted the track (first fix or lost track).
+    """
+
+    accepted: bool
+    nis: float
+    reason: str | None
+    reinitialized: bool
+
+
+def error_state(estimate: TargetEstimate, x: float, y: float, theta: float, omega: float, v: float,
+                z: float) -> Vector:
+    """ξ of a truth against an estimate, both in the same ``odom`` frame: (6,) float array.
+
+    Truth: position (x, y) m, heading θ rad, yaw rate ω rad/s, forward speed v m/s, height z m.
+    ξ = [log(X̂⁻¹X)^∨ (m, m, rad); ω − ω̂; v − v̂; z − ẑ_g], the error the covariance describes.
+    """
+    px, py, pz = (float(value) for value in estimate.position)
+    dx, dy, dtheta = between_se2(px, py, estimate.heading, x, y, theta)
+    rho_x, rho_y, phi = log_se2(dx, dy, dtheta)
+    return np.array([rho_x, rho_y, phi, omega - estimate.yaw_rate, v - estimate.speed, z - pz])
+
+
+def nees(estimate: TargetEstimate, x: float, y: float, theta: float, omega: float, v: float, z: float) -> float:
+    """Normalized estimation error squared ξᵀ P⁻¹ ξ (6 dof) of a truth (see :func:`error_state`)."""
+    xi = error_state(estimate, x, y, theta, omega, v, z)
+    return float(xi @ np.linalg.solve(estimate.covariance, xi))
+
+
+# Taylor coefficients in θ² of the functions g(θ) below (odd ones carry an extra factor θ), used
+# for |θ| < _SERIES_LIMIT where the closed forms cancel; both are accurate to ~3e-16 relative.
+_SERIES_LIMIT = 2.0
+_G_F3 = (0.041666666666666664, -0.001388888888888889, 2.48015873015873e-05, -2.755731922398589e-07,
+         2.08767569878681e-09, -1.1470745597729725e-11, 4.779477332387385e-14, -1.5619206968586225e-16,
+         4.110317623312165e-19, -8.896791392450574e-22, 1.6117375710961184e-24, -2.4795962632247976e-27,
+         3.279889237069838e-30, -3.7699876288159054e-33)
+_G_F4 = (0.16666666666666666, -0.008333333333333333, 0.0001984126984126984, -2.7557319223985893e-06,
+         2.505210838544172e-08, -1.6059043836821613e-10, 7.647163731819816e-13, -2.8114572543455206e-15,
+         8.22063524662433e-18, -1.9572941063391263e-20, 3.868170170630684e-23, -6.446950284384474e-26,
+         9.183689863795546e-29, -1.1309962886447716e-31)
+_G_TF3 = (0.03333333333333333, -0.0011904761904761906, 2.2045855379188714e-05, -2.505210838544172e-07,
+          1.9270852604185937e-09, -1.0706029224547743e-11, 4.498331606952833e-14, -1.4797143443923793e-16,
+          3.9145882126782523e-19, -8.509974375387505e-22, 1.5472680682522736e-24, -2.387759364586842e-27,
+          3.166789608205361e-30, -3.6483751246605535e-33)
+_G_TF4 = (0.125, -0.006944444444444444, 0.00017361111111111112, -2.48015873015873e-06, 2.296443268665491e-08,
+          -1.4911969277048643e-10, 7.169215998581078e-13, -2.6552651846596585e-15, 7.809603484293113e-18,
+          -1.8683261924146203e-20, 3.706996413521072e-23, -6.198990658061994e-26, 8.855700940088562e-29,
+          -1.0932964123566126e-31)
+_G_F33 = (0.0, 0.003968253968253968, -0.00030864197530864197, 1.2325637325637326e-05, -3.2503504725726946e-07,
+          6.243144470657698e-09, -9.203586467825497e-11, 1.0771991601766658e-12, -1.0261075206600742e-14,
+          8.111970610190972e-17, -5.408062927757621e-19, 3.08153019491944e-21, -1.517996889025413e-23,
+          6.529020871973726e-26)
+_G_F34 = (0.013888888888888888, -0.001388888888888889, 6.779100529100529e-05, -2.1127278071722516e-06,
+          4.6823583529932736e-08, -7.823048497651672e-10, 1.0233392021678324e-11, -1.0774128966930779e-13,
+          9.32876620171962e-16, -6.7600786596970275e-18, 4.160065763141244e-20, -2.201095489086849e-22,
+          1.0119982351559275e-24, -4.0806383794179654e-27)
+_G_F44 = (0.05, -0.005952380952380952, 0.00034722222222222224, -1.2776575276575277e-05, 3.285680369013702e-07,
+          -6.26302709636043e-09, 9.212020839588534e-11, -1.077478661775051e-12, 1.026181897836115e-14,
+          -8.112133073338138e-17, 5.40809258372893e-19, -3.0815347867643718e-21, 1.517997499763409e-23,
+          -6.52902157732625e-26)
+
+
+def _horner(coefficients: tuple[float, ...], x: float) -> float:
+    total = 0.0
+    for coefficient in reversed(coefficients):
+        total = total * x + coefficient
+    return total
+
+
+def _sinc(x: float) -> float:
+    """sin x / x, 1 at 0."""
+    return math.sin(x) / x if abs(x) > 1e-4 else 1.0 - x * x / 6.0
+
+
+def discretize(dt: float, omega: float, speed: float, q: Vector, coupled: bool = True) -> tuple[Vector, Vector]:
+    """Φ = exp(A dt) and Q_d = ∫₀^dt exp(Aτ) diag(q) exp(Aτ)ᵀ dτ for the Jacobian A at (ω̂, v̂), in closed form.
+
+    dt s, ω̂ rad/s, v̂ m/s, q (6,) continuous spectral densities (units in the module docstring);
+    ``coupled`` False drops A's v column (a held target: v fixed at 0, not estimated). With
+    θ = ω̂ dt, every entry is dt^k g(θ) for a few functions g (integrals of products of sin, cos and
+    polynomials in τ), evaluated by closed forms or, for |θ| < 2 where those cancel, by their Taylor
+    series: exact to rounding for any dt, no matrix exponential. Returns new (6, 6) arrays.
+    """
+    T, v = dt, speed
+    th = omega * dt
+    t2 = th * th
+    c, s = math.cos(th), math.sin(th)
+    sinc_half = _sinc(0.5 * th)
+    g_f1 = 0.5 * sinc_half * sinc_half  # (1 − cos θ)/θ²
+    g_f12 = 0.125 * th * sinc_half**4  # (1 − cos θ)²/(2θ³)
+    g_cc = 0.5 + 0.5 * _sinc(2.0 * th)  # ∫cos²/T
+    g_sc = 0.5 * th * _sinc(th) ** 2  # ∫sin cos/T
+    if abs(th) < _SERIES_LIMIT:
+        g_f3 = th * _horner(_G_F3, t2)
+        g_f4 = _horner(_G_F4, t2)
+        g_tf3 = th * _horner(_G_TF3, t2)
+        g_tf4 = _horner(_G_TF4, t2)
+        g_f33 = _horner(_G_F33, t2)
+        g_f34 = th * _horner(_G_F34, t2)
+        g_f44 = _horner(_G_F44, t2)
+    else:
+        g_f3 = (0.5 * t2 + c - 1.0) / (t2 * th)
+        g_f4 = (th - s) / (t2 * th)
+        g_tf3 = (t2 * th / 3.0 + th * c - s) / (t2 * t2)
+        g_tf4 = (0.5 * t2 - th * s - c + 1.0) / (t2 * t2)
+        g_f33 = (t2 * th / 3.0 + 2.0 * th * c + 0.5 * th - 2.0 * s - 0.5 * s * c) / (t2 * t2 * th)
+        g_f34 = 0.5 * (th - s) ** 2 / (t2 * t2 * th)
+        g_f44 = (6.0 * th - 8.0 * s + 2.0 * s * c) / (4.0 * t2 * t2 * th)
+    T2 = T * T
+    T3 = T2 * T
+    T5 = T3 * T2
+    # Φ: sin θ/ω̂, (1 − cos θ)/ω̂, (θ − sin θ)/ω̂², (1 − cos θ)/ω̂².
+    f1, f2, f3, f4 = T * _sinc(th), T * th * g_f1, T2 * th * g_f4, T2 * g_f1
+    cv = 1.0 if coupled else 0.0
+    Phi = np.array(((c, s, v * f2, v * f3, cv * f1, 0.0),
+                    (-s, c, v * f1, v * f4, -cv * f2, 0.0),
+                    (0.0, 0.0, 1.0, T, 0.0, 0.0),
+                    (0.0, 0.0, 0.0, 1.0, 0.0, 0.0),
+                    (0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+                    (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)))
+    # ∫₀^T of the products that Φ(τ) diag(q) Φ(τ)ᵀ is made of.
+    i_cc = T * g_cc
+    i_ss = T - i_cc
+    i_sc = T * g_sc
+    i_1, i_2 = T2 * g_f1, T2 * th * g_f4
+    i_3, i_4 = T3 * g_f3, T3 * g_f4
+    i_t3, i_t4 = T2 * T2 * g_tf3, T2 * T2 * g_tf4
+    i_22 = T3 * t2 * g_f44
+    i_11 = T3 * 2.0 * g_f4 - i_22
+    i_12 = T3 * g_f12
+    i_33, i_34, i_44 = T5 * g_f33, T5 * g_f34, T5 * g_f44
+    qx, qy, qt, qw, qv, qz = q.tolist()
+    qv_c = qv * cv
+    v2 = v * v
+    q00 = qx * i_cc + qy * i_ss + v2 * (qt * i_22 + qw * i_33) + qv_c * i_11
+    q01 = (qy - qx) * i_sc + v2 * (qt * i_12 + qw * i_34) - qv_c * i_12
+    q11 = qx * i_ss + qy * i_cc + v2 * (qt * i_11 + qw * i_44) + qv_c * i_22
+    q02 = v * (qt * i_2 + qw * i_t3)
+    q12 = v * (qt * i_1 + qw * i_t4)
+    q03, q13 = qw * v * i_3, qw * v * i_4
+    q04, q14 = qv_c * i_1, -qv_c * i_2
+    q22, q23, q33 = qt * T + qw * T3 / 3.0, 0.5 * qw * T2, qw * T
+    Qd = np.array(((q00, q01, q02, q03, q04, 0.0),
+                   (q01, q11, q12, q13, q14, 0.0),
+                   (q02, q12, q22, q23, 0.0, 0.0),
+                   (q03, q13, q23, q33, 0.0, 0.0),
+                   (q04, q14, 0.0, 0.0, qv * T, 0.0),
+                   (0.0, 0.0, 0.0, 0.0, 0.0, qz * T)))
+    return Phi, Qd
+
+
+_Point = tuple[float, float, float]  # a measured position (m, odom)
+_Cov = tuple[float, float, float, float, float, float]  # N's entries 00, 01, 02, 11, 12, 22 (m²)
+_Fix = tuple[float, float, float, float]  # (t s, x m, y m, per-axis variance m²) of a fix in odom
+
+
+class _Snapshot(NamedTuple):
+    """The whole filter state at ``time`` (s): what a delayed measurement rolls back to."""
+
+    time: float
+    x: float
+    y: float
+    theta: float
+    omega: float
+    speed: float
+    z: float
+    P: Vector
+    stopped: bool
+    resolved: bool
+    rejections: int
+    hold_fixes: tuple[_Fix, ...]
+
+
+class _Entry(NamedTuple):
+    """A measurement kept for re-application, and the posterior right after it."""
+
+    stamp: float
+    point: _Point
+    cov: _Cov
+    posterior: _Snapshot
+
+
+class TargetLIEKF:
+    """Left-invariant EKF of one target in the Defender's ``odom`` frame (module docstring).
+
+    Call :meth:`predict` at the control rate and :meth:`update` with each virtual measurement;
+    read :meth:`estimate`. Times are stamps in seconds; nothing here reads a clock.
+    """
+
+    def __init__(self, params: TargetFilterParams) -> None:
+        params.validate()
+        self._params = params
+        self._gate = math.inf if params.gate_probability >= 1.0 else float(chi2.ppf(params.gate_probability, 3))
+        self._exit_chi2 = float(chi2.ppf(ZUPT_EXIT_PROBABILITY, 2))
+        self._exit_velocity_chi2 = float(chi2.ppf(ZUPT_EXIT_VELOCITY_PROBABILITY, 2))
+        q = np.square(np.asarray(params.process_std, dtype=float))
+        self._q_moving = q
+        q_held = q.copy()
+        q_held[0:2] *= params.zupt_position_noise_scale
+        q_held[3] = 0.0  # the in-place yaw rate of a stop is constant (re-anchored at the stop)
+        q_held[4] = 0.0  # v is held at 0 and decoupled
+        self._q_held = q_held
+        self._P0 = np.square(np.asarray(params.initial_std, dtype=float))
+        self.counters = Counters()
+        # Φ and Q_d depend only on (dt, ω̂, v̂, held): computed once per update interval.
+        self._cache: dict[int, tuple[Vector, Vector]] = {}
+        self._cache_key: tuple[float, float, bool] | None = None
+        self._tmp = np.empty((6, 6))
+        self._P = np.zeros((6, 6))
+        self.reset()
+
+    # ----------------------------------------------------------------------------------------- API
+
+    @property
+    def initialized(self) -> bool:
+        """True once a first measurement has started the track."""
+        return self._initialized
+
+    @property
+    def time(self) -> float:
+        """Time (s) of the current state: the latest predict time or accepted stamp (-inf before any)."""
+        return self._time
+
+    def reset(self) -> None:
+        """Forget the track and its history (the counters are kept)."""
+        self._initialized = False
+        self._time = -math.inf
+        self._x = self._y = self._theta = self._omega = self._speed = self._z = 0.0
+        self._P[...] = np.diag(self._P0)
+        self._stopped = True
+        self._resolved = False
+        self._rejections = 0
+        self._hold_fixes: tuple[_Fix, ...] = ()
+        self._history: list[_Entry] = []
+        self._base: _Snapshot | None = None
+        self._estimate: TargetEstimate | None = None
+
+    def predict(self, t: float) -> None:
+        """Propagate mean and covariance to time ``t`` (s); a ``t`` not after :attr:`time` is a no-op."""
+        if not t > self._time:
+            return
+        if self._initialized:
+            self._propagate(t - self._time)
+            self._estimate = None
+        self._time = t
+
+    def update(self, stamp: float, y: Vector, N: Vector) -> UpdateResult:
+        """Process the virtual measurement ``y`` (3,) m in ``odom``, covariance ``N`` (3, 3) m², taken at ``stamp`` s.
+
+        Refused (and counted) when non-finite, when N is not symmetric positive definite, when
+        older than max_lag_s behind :attr:`time` or later than future_tolerance_s ahead of it. A late
+        measurement within the lag is processed at its stamp and the later ones re-applied; the
+        state ends at max(:attr:`time`, stamp).
+        """
+        checked = _checked_measurement(stamp, y, N)
+        if isinstance(checked, str):
+            return self._reject(checked)
+        point, cov = checked
+        p = self._params
+        if stamp > self._time + p.future_tolerance_s and self._time > -math.inf:
+            return self._reject("future")
+        if stamp < self._time - p.max_lag_s:
+            return self._reject("too_old")
+        now = max(self._time, stamp)
+        if not self._initialized:
+            self._time = stamp
+            self._start(point, cov)
+            self._base = self._snapshot()
+            self._history = []
+            self._propagate_to(now)
+            self.counters.add("initialized")
+            return UpdateResult(True, math.nan, None, True)
+        assert self._base is not None
+        if stamp < self._base.time:
+            return self._reject("before_init")
+        history = self._history
+        index = bisect.bisect_right([entry.stamp for entry in history], stamp)
+        if index < len(history) or stamp < self._time:
+            # Late: restart from the posterior just before its stamp.
+            self._restore(history[index - 1].posterior if index else self._base)
+        self._propagate_to(stamp)
+        result = self._correct(point, cov)
+        history.insert(index, _Entry(stamp, point, cov, self._snapshot()))
+        for later in range(index + 1, len(history)):
+            entry = history[later]
+            self._propagate_to(entry.stamp)
+            self._correct(entry.point, entry.cov)
+            history[later] = entry._replace(posterior=self._snapshot())
+        self._propagate_to(now)
+        self._prune()
+        if not result.accepted:
+            self.counters.add(result.reason or "rejected")
+        elif result.reinitialized:
+            self.counters.add("reinitialized")
+        return result
+
+    def estimate(self) -> TargetEstimate:
+        """Mean and 6×6 error-state covariance at :attr:`time` (``odom`` frame; see TargetEstimate).
+
+        ``stopped`` is True while the track is held (ZUPT, or heading not yet resolved). The same
+        object is returned until the state changes: treat its arrays as read-only.
+        """
+        if self._estimate is None:
+            self._estimate = TargetEstimate(
+                stamp=self._time,
+                position=np.array((self._x, self._y, self._z)),
+                heading=self._theta,
+                yaw_rate=self._omega,
+                speed=self._speed,
+                covariance=self._P.copy(),
+                stopped=self._stopped,
+            )
+        return self._estimate
+
+    # ---------------------------------------------------------------------------- bookkeeping
+
+    def _reject(self, reason: str) -> UpdateResult:
+        self.counters.add(reason)
+        return UpdateResult(False, math.nan, reason, False)
+
+    def _snapshot(self) -> _Snapshot:
+        return _Snapshot(self._time, self._x, self._y, self._theta, self._omega, self._speed, self._z,
+                         self._P.copy(), self._stopped, self._resolved, self._rejections, self._hold_fixes)
+
+    def _restore(self, s: _Snapshot) -> None:
+        self._time, self._x, self._y, self._theta = s.time, s.x, s.y, s.theta
+        self._omega, self._speed, self._z = s.omega, s.speed, s.z
+        self._P[...] = s.P
+        self._stopped, self._resolved, self._rejections = s.stopped, s.resolved, s.rejections
+        self._hold_fixes = s.hold_fixes
+
+    def _prune(self) -> None:
+        """Drop history older than max_lag_s; the newest dropped posterior becomes the base."""
+        horizon = self._time - self._params.max_lag_s
+        history = self._history
+        drop = 0
+        while drop < len(history) and history[drop].stamp < horizon:
+            drop += 1
+        if drop:
+            self._base = history[drop - 1].posterior
+            del history[:drop]
+
+    # ------------------------------------------------------------------------------ prediction
+
+    def _propagate_to(self, t: float) -> None:
+        if t > self._time:
+            self._propagate(t - self._time)
+            self._time = t
+        self._estimate = None
+
+    def _propagate(self, dt: float) -> None:
+        """Mean by the exact SE(2) exponential, covariance by P ← Φ P Φᵀ + Q_d (both exact for constant A)."""
+        omega, speed, held = self._omega, self._speed, self._stopped
+        key = (omega, speed, held)
+        if key != self._cache_key:
+            self._cache.clear()
+            self._cache_key = key
+        # Ticks at a fixed rate give intervals equal up to the rounding of the stamps (~1e-14 s at
+        # t ~ 100 s): reuse Φ, Q_d within 1 ps (relative error < 1e-10).
+        slot = round(dt * 1e12)
+        cached = self._cache.get(slot)
+        if cached is None:
+            if len(self._cache) >= 4:  # a late measurement's odd intervals: keep the cache small
+                self._cache.clear()
+            cached = discretize(dt, omega, speed, self._q_held if held else self._q_moving, coupled=not held)
+            self._cache[slot] = cached
+        Phi, Qd = cached
+        dx, dy, dtheta = exp_se2(speed * dt, 0.0, omega * dt)
+        c, s = math.cos(self._theta), math.sin(self._theta)
+        self._x += c * dx - s * dy
+        self._y += s * dx + c * dy
+        self._theta = wrap_angle(self._theta + dtheta)
+        P, tmp = self._P, self._tmp
+        np.matmul(Phi, P, out=tmp)
+        np.matmul(tmp, Phi.T, out=P)
+        P += Qd
+
+    # ---------------------------------------------------------------------------------- update
+
+    def _start(self, point: _Point, cov: _Cov) -> None:
+        """(Re)start the track at the current time from one fix: held, heading unresolved.
+
+        Position and z_g from the fix with its own covariance (θ̂ = 0, so T = I), the horizontal
+        block's smallest eigenvalue and z_g's variance raised to at least initial_std²; θ, ω, v
+        from initial_std, uncorrelated; v̂ = ω̂ = 0.
+        """
+        self._initialized = True
+        self._x, self._y, self._z = point
+        self._theta = self._omega = self._speed = 0.0
+        n00, n01, n02, n11, n12, n22 = cov
+        P, P0 = self._P, self._P0
+        P[...] = 0.0
+        # Inflated isotropically until no horizontal direction is known better than initial_std
+        # (a floor along the odom axes would not survive a change of frame).
+        smallest = 0.5 * (n00 + n11) - math.hypot(0.5 * (n00 - n11), n01)
+        lift = max(0.0, max(P0[0], P0[1]) - smallest)
+        P[0, 0], P[0, 1], P[0, 5], P[1, 1], P[1, 5], P[5, 5] = n00 + lift, n01, n02, n11 + lift, n12, max(n22, P0[5])
+        P[1, 0], P[5, 0], P[5, 1] = n01, n02, n12
+        for i in (2, 3, 4):
+            P[i, i] = P0[i]
+        self._stopped = True
+        self._resolved = False
+        self._rejections = 0
+        self._hold_fixes = ((self._time, point[0], point[1], 0.5 * (n00 + n11)),)
+
+    def _correct(self, point: _Point, cov: _Cov) -> UpdateResult:
+        """Process one measurement at the current time (the state is the prior at its stamp)."""
+        if self._stopped:
+            # Every fix of a hold counts for the motion test, gated ones included: a target that
+            # drives off is exactly what the held model rejects.
+            fix = (self._time, point[0], point[1], 0.5 * (cov[0] + cov[3]))
+            self._hold_fixes = (*self._hold_fixes[1 - ZUPT_FIXES_KEPT:], fix)
+            self._leave_hold_if_moving()
+        c, s = math.cos(self._theta), math.sin(self._theta)
+        ex, ey = point[0] - self._x, point[1] - self._y
+        z0, z1, z2 = c * ex + s * ey, -s * ex + c * ey, point[2] - self._z
+        # T N Tᵀ with T = blockdiag(R̂ᵀ, 1): the noise in the target's body frame, cross terms kept.
+        n00, n01, n02, n11, n12, n22 = cov
+        r00 = c * c * n00 + 2.0 * c * s * n01 + s * s * n11
+        r01 = (c * c - s * s) * n01 + c * s * (n11 - n00)
+        r11 = s * s * n00 - 2.0 * c * s * n01 + c * c * n11
+        r02 = c * n02 + s * n12
+        r12 = c * n12 - s * n02
+        P = self._P
+        a, b, e = P[0, 0] + r00, P[0, 1] + r01, P[0, 5] + r02
+        d, f, g = P[1, 1] + r11, P[1, 5] + r12, P[5, 5] + n22
+        # S⁻¹ from the cofactors of the symmetric S = [[a, b, e], [b, d, f], [e, f, g]].
+        c00, c01, c02 = d * g - f * f, e * f - b * g, b * f - d * e
+        c11, c12, c22 = a * g - e * e, b * e - a * f, a * d - b * b
+        det = a * c00 + b * c01 + e * c02
+        if not (det > 0.0 and a > 0.0 and c22 > 0.0):
+            return UpdateResult(False, math.nan, "bad_covariance", False)
+        w0 = (c00 * z0 + c01 * z1 + c02 * z2) / det
+        w1 = (c01 * z0 + c11 * z1 + c12 * z2) / det
+        w2 = (c02 * z0 + c12 * z1 + c22 * z2) / det
+        nis = z0 * w0 + z1 * w1 + z2 * w2
+        if nis > self._gate:
+            self._rejections += 1
+            if self._rejections < self._params.lost_after_rejections:
+                return UpdateResult(False, nis, "gated", False)
+            self._start(point, cov)
+            return UpdateResult(True, nis, None, True)
+        self._rejections = 0
+        # K = P Hᵀ S⁻¹, δ = K z = P Hᵀ (S⁻¹ z); Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ.
+        PHt = P.take(_MEAS, axis=1)
+        inv = 1.0 / det
+        K = PHt @ np.array(((c00 * inv, c01 * inv, c02 * inv), (c01 * inv, c11 * inv, c12 * inv),
+                            (c02 * inv, c12 * inv, c22 * inv)))
+        delta = (PHt @ np.array((w0, w1, w2))).tolist()
+        IKH = _EYE6 - K @ _H
+        tmp = self._tmp
+        np.matmul(IKH, P, out=tmp)
+        KR = K @ np.array(((r00, r01, r02), (r01, r11, r12), (r02, r12, n22)))
+        np.matmul(tmp, IKH.T, out=P)
+        P += KR @ K.T
+        np.add(P, P.T, out=tmp)
+        np.multiply(tmp, 0.5, out=P)
+        self._apply(delta)
+        if self._stopped:
+            self._speed = 0.0
+        else:
+            self._speed = max(self._speed, 0.0)  # forward-only vehicle
+            if self._params.zupt_enabled and self._speed < self._params.zupt_enter_speed:
+                self._enter_hold()
+        return UpdateResult(True, nis, None, False)
+
+    def _apply(self, delta: list[float]) -> None:
+        """X̂ ← X̂ exp(δ_{0:3}^); ω̂, v̂, ẑ_g additive."""
+        dx, dy, dtheta = exp_se2(delta[0], delta[1], delta[2])
+        c, s = math.cos(self._theta), math.sin(self._theta)
+        self._x += c * dx - s * dy
+        self._y += s * dx + c * dy
+        self._theta = wrap_angle(self._theta + dtheta)
+        self._omega += delta[3]
+        self._speed += delta[4]
+        self._z += delta[5]
+
+    # ---------------------------------------------------------------------------------- ZUPT
+
+    def _enter_hold(self) -> None:
+        """Stopped: v̂ = 0 and decoupled; ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std.
+
+        The re-anchoring is a zero pseudo-measurement of the stop's yaw rate, a new variable (the
+        driving yaw rate ends with the stop), so it informs no other state; it is then held
+        constant (an in-place rotation keeps its rate), while heading noise stays active.
+        """
+        self._stopped = True
+        self._speed = self._omega = 0.0
+        pin = self._params.zupt_yaw_rate_std
+        P = self._P
+        _isolate(P, 3, pin * pin)
+        _isolate(P, 4, P[4, 4])
+        self._hold_fixes = ()
+
+    def _leave_hold_if_moving(self) -> None:
+        """Motion test of a held track; on motion, restart heading, speed, yaw rate and position.
+
+        Motion is declared when the mean displacement of the newest ZUPT_EXIT_FIXES fixes from the
+        held position (each clipped at ZUPT_EXIT_CLIP_SIGMAS σ, so that a lone outlier cannot pass)
+        exceeds the χ²(2) quantile ZUPT_EXIT_PROBABILITY, or when the velocity of a line fitted to
+        the fixes of the last ZUPT_FIT_WINDOW_S is significant at ZUPT_EXIT_VELOCITY_PROBABILITY
+        (a held position with large process noise follows a slow start). The fit gives the new
+        velocity and the current position; its heading replaces the filter's when the filter has
+        none, when the fit is the more certain, or when the two disagree beyond 3σ (an in-place
+        rotation during the stop).
+        """
+        fixes = self._hold_fixes
+        if len(fixes) < ZUPT_EXIT_FIXES:
+            return
+        P = self._P
+        var_p = 0.5 * (P[0, 0] + P[1, 1])
+        sx = sy = s_var = 0.0
+        for _, x, y, var in fixes[-ZUPT_EXIT_FIXES:]:
+            ex, ey = x - self._x, y - self._y
+            norm = math.hypot(ex, ey)
+            limit = ZUPT_EXIT_CLIP_SIGMAS * math.sqrt(var + var_p)
+            if norm > limit:
+                ex, ey = ex * limit / norm, ey * limit / norm
+            sx += ex
+            sy += ey
+            s_var += var
+        k = ZUPT_EXIT_FIXES
+        displaced = (sx * sx + sy * sy) / (k * k) > self._exit_chi2 * (s_var / (k * k) + var_p)
+        fit = _line_fit(fixes, self._time - ZUPT_FIT_WINDOW_S)
+        if fit is None:
+            return
+        ux, uy, var_u, px, py, var_c, _ = fit
+        speed2 = ux * ux + uy * uy
+        moving = displaced or speed2 > self._exit_velocity_chi2 * var_u
+        if not moving or speed2 <= 0.0:
+            return
+        heading = math.atan2(uy, ux)
+        var_heading = min(var_u / speed2, self._P0[2])
+        if (not self._resolved or var_heading < P[2, 2]
+                or wrap_angle(heading - self._theta) ** 2 > 9.0 * (P[2, 2] + var_heading)):
+            self._theta = heading
+            _isolate(P, 2, var_heading)
+            self._resolved = True
+        self._speed = max(0.0, ux * math.cos(self._theta) + uy * math.sin(self._theta))
+        _isolate(P, 4, max(var_u, self._P0[4]))
+        self._omega = 0.0
+        _isolate(P, 3, self._P0[3])
+        # The held position lags a target that drove off: take the fit's, uncorrelated (which also
+        # makes the body-frame position block indifferent to a heading just replaced).
+        self._x, self._y = px, py
+        for i in (0, 1):
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+        P[0, 0] = P[1, 1] = var_c
+        self._stopped = False
+        self._hold_fixes = ()
+
+
+# ZUPT motion test and restart (chosen from Monte Carlo evidence on seeds >= 1000, SPEC §7 profile).
+ZUPT_EXIT_FIXES = 3  # newest fixes whose mean displacement decides "moving"
+ZUPT_EXIT_PROBABILITY = 0.95  # χ²(2) quantile of that displacement (5.99)
+ZUPT_EXIT_CLIP_SIGMAS = 2.5  # each fix's displacement is clipped at this many σ
+ZUPT_FIT_WINDOW_S = 0.5  # s of fixes fitted by a line to restart the motion states
+ZUPT_EXIT_VELOCITY_PROBABILITY = 0.999  # χ²(2) quantile of the fitted velocity (13.8)
+ZUPT_FIXES_KEPT = 8  # fixes of a hold remembered (>= the fit window at 10 Hz)
+
+
+def _isolate(P: Vector, i: int, variance: float) -> None:
+    """Make state ``i`` uncorrelated with the others, with the given variance (P stays SPD)."""
+    P[i, :] = 0.0
+    P[:, i] = 0.0
+    P[i, i] = variance
+
+
+def _line_fit(fixes: tuple[_Fix, ...], since: float) -> tuple[float, float, float, float, float, float, int] | None:
+    """Least-squares constant-velocity line through the fixes at t >= since (odom, m and s).
+
+    Returns (u_x, u_y, var_u, x, y, var_c, n): velocity m/s and its per-axis variance m²/s², the
+    line's position at the newest fix's time with its per-axis variance m², and the number of
+    fixes used; None with fewer than 4 (so that one outlier can always be recognised): the one
+    whose residual most exceeds 4σ of its own spread (the leverage of a fix at the window's end
+    lets it pull the line) is dropped and the line refitted.
+    """
+    used = [f for f in fixes if f[0] >= since - 1e-9]
+    fit = _least_squares(used) if len(used) >= 4 else None
+    if fit is None:
+        return None
+    scores, n = fit[-1], len(used)
+    worst = max(range(n), key=scores.__getitem__)
+    if scores[worst] > 16.0 * 2.0 * fit[-2]:
+        del used[worst]
+        fit = _least_squares(used)
+        if fit is None:
+            return None
+    t_mean, x_mean, y_mean, ux, uy, stt, var_fix, _ = fit
+    t_end = fixes[-1][0] - t_mean
+    var_c = var_fix * (1.0 / len(used) + t_end * t_end / stt)
+    return ux, uy, var_fix / stt, x_mean + ux * t_end, y_mean + uy * t_end, var_c, len(used)
+
+
+def _least_squares(used: list[_Fix]) -> tuple[float, float, float, float, float, float, float, list[float]] | None:
+    """(t̄, x̄, ȳ, u_x, u_y, Σ(t − t̄)², mean variance, scores) of the line through ``used``; the
+    scores are each fix's squared residual over its share 1 − h of the noise (h: leverage)."""
+    n = len(used)
+    if n < 3:
+        return None
+    t_mean = sum(f[0] for f in used) / n
+    x_mean = sum(f[1] for f in used) / n
+    y_mean = sum(f[2] for f in used) / n
+    var_fix = sum(f[3] for f in used) / n
+    stt = sxt = syt = 0.0
+    for t, x, y, _ in used:
+        dt = t - t_mean
+        stt += dt * dt
+        sxt += dt * (x - x_mean)
+        syt += dt * (y - y_mean)
+    if stt <= 0.0:
+        return None
+    ux, uy = sxt / stt, syt / stt
+    scores = [((x - x_mean - ux * (t - t_mean)) ** 2 + (y - y_mean - uy * (t - t_mean)) ** 2)
+              / (1.0 - 1.0 / n - (t - t_mean) ** 2 / stt) for t, x, y, _ in used]
+    return t_mean, x_mean, y_mean, ux, uy, stt, var_fix, scores
+
+
+def _checked_measurement(stamp: float, y: Vector, N: Vector) -> tuple[_Point, _Cov] | str:
+    """The measurement as floats (N symmetrized), or the reason to refuse it.
+
+    Raises ValueError on wrong shapes (a caller's bug); returns ``"non_finite"`` for NaN/inf in
+    the stamp, y or N, ``"bad_covariance"`` for an N that is not symmetric positive definite.
+    """
+    y_arr = np.asarray(y, dtype=float)
+    N_arr = np.asarray(N, dtype=float)
+    if y_arr.shape != (3,) or N_arr.shape != (3, 3):
+        raise ValueError(f"y must be (3,) and N (3, 3), got {y_arr.shape} and {N_arr.shape}")
+    y0, y1, y2 = y_arr.tolist()
+    (a, b, e), (b2, d, f), (e2, f2, g) = N_arr.tolist()
+    # A sum is finite only if every term is (an overflow to inf is refused too).
+    if not math.isfinite(stamp + y0 + y1 + y2 + a + b + e + b2 + d + f + e2 + f2 + g):
+        return "non_finite"
+    tolerance = 1e-9 * (abs(a) + abs(d) + abs(g))
+    if abs(b - b2) > tolerance or abs(e - e2) > tolerance or abs(f - f2) > tolerance:
+        return "bad_covariance"
+    b, e, f = 0.5 * (b + b2), 0.5 * (e + e2), 0.5 * (f + f2)
+    minor = a * d - b * b
+    det = a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e)
+    if not (a > 0.0 and minor > 0.0 and det > 0.0):
+        return "bad_covariance"
+    return (y0, y1, y2), (a, b, e, d, f, g)

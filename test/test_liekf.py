@@ -1,0 +1,609 @@
+"""Target LIEKF (SPEC §3) against finite differences, dense references and Monte Carlo ground truth."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from copy import deepcopy
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from scipy.stats import chi2
+
+from target_protection.core.liekf import TargetLIEKF, UpdateResult, discretize, error_state, nees
+from target_protection.core.params import DefenderParams, TargetFilterParams
+from target_protection.core.se2 import exp_se2, wrap_angle
+from target_protection.core.types import TargetEstimate
+
+SIGMA = 0.02  # m per axis, SPEC §7
+# The ground profile's defaults were tuned on seeds >= 1000; the tests below use seeds 2000+.
+PARAMS = TargetFilterParams()
+N_ISO = SIGMA**2 * np.eye(3)
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+
+def jacobian(omega: float, speed: float) -> np.ndarray:
+    """SPEC §3's A, written out independently of the filter."""
+    A = np.zeros((6, 6))
+    A[0, 1], A[0, 4] = omega, 1.0
+    A[1, 0], A[1, 2] = -omega, speed
+    A[2, 3] = 1.0
+    return A
+
+
+def van_loan(A: np.ndarray, q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    M = np.zeros((12, 12))
+    M[:6, :6], M[:6, 6:], M[6:, 6:] = -A, np.diag(q), A.T
+    E = expm(M * dt)
+    Phi = E[6:, 6:].T
+    return Phi, Phi @ E[:6, 6:]
+
+
+def hat(vx: float, vy: float, omega: float) -> np.ndarray:
+    return np.array([[0.0, -omega, vx], [omega, 0.0, vy], [0.0, 0.0, 0.0]])
+
+
+def pose_matrix(x: float, y: float, theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def make_estimate(x: float, y: float, theta: float, omega: float, speed: float, z: float,
+                  P: np.ndarray | None = None) -> TargetEstimate:
+    return TargetEstimate(0.0, np.array([x, y, z]), theta, omega, speed, np.eye(6) if P is None else P)
+
+
+def perturb(state: tuple[float, ...], xi: np.ndarray) -> tuple[float, ...]:
+    """Truth = estimate ⊕ ξ: X = X̂ exp(ξ_pose^), the rest additive."""
+    x, y, theta, omega, speed, z = state
+    dx, dy, dtheta = exp_se2(*xi[:3])
+    c, s = math.cos(theta), math.sin(theta)
+    return (x + c * dx - s * dy, y + s * dx + c * dy, theta + dtheta, omega + xi[3], speed + xi[4], z + xi[5])
+
+
+def flow(state: tuple[float, ...], dt: float) -> tuple[float, ...]:
+    """Exact constant-velocity unicycle motion over dt (the model's noise-free dynamics)."""
+    x, y, theta, omega, speed, z = state
+    dx, dy, dtheta = exp_se2(speed * dt, 0.0, omega * dt)
+    c, s = math.cos(theta), math.sin(theta)
+    return (x + c * dx - s * dy, y + s * dx + c * dy, theta + dtheta, omega, speed, z)
+
+
+def unicycle_truth(rng: np.random.Generator, duration: float, rotate_in_place: bool = True,
+                   dt: float = 0.01) -> np.ndarray:
+    """SPEC §7 Target 1: (t, x, y, θ, ω, v, z) at 100 Hz.
+
+    Commands held U(1, 4) s; with probability 0.8 drive at v ~ U(0.05, 0.36) m/s, ω ~ U(−1.6, 1.6)
+    rad/s, else stop (v = 0; half of the stops rotate in place at ω ~ U(−0.8, 0.8)); first-order
+    smoothing τ = 0.3 s of (v, ω); exact integration over 4 substeps per tick; marker at z = 0.2 m.
+    """
+    n = round(duration / dt) + 1
+    out = np.zeros((n, 7))
+    x = y = 0.0
+    theta = float(rng.uniform(-math.pi, math.pi))
+    omega = speed = 0.0
+    v_cmd = w_cmd = 0.0
+    left = 0.0
+    h = dt / 4
+    alpha = 1.0 - math.exp(-h / 0.3)
+    for k in range(n):
+        out[k] = (k * dt, x, y, theta, omega, speed, 0.2)
+        if left <= 0.0:
+            if rng.random() < 0.2:
+                v_cmd = 0.0
+                w_cmd = float(rng.uniform(-0.8, 0.8)) if rotate_in_place and rng.random() < 0.5 else 0.0
+            else:
+                v_cmd, w_cmd = float(rng.uniform(0.05, 0.36)), float(rng.uniform(-1.6, 1.6))
+            left = float(rng.uniform(1.0, 4.0))
+        left -= dt
+        for _ in range(4):
+            speed += alpha * (v_cmd - speed)
+            omega += alpha * (w_cmd - omega)
+            mid = theta + 0.5 * omega * h
+            x += speed * h * math.cos(mid)
+            y += speed * h * math.sin(mid)
+            theta += omega * h
+        theta = wrap_angle(theta)
+    return out
+
+
+def scripted_truth(segments: list[tuple[float, float, float]], theta0: float = 0.4, dt: float = 0.01) -> np.ndarray:
+    """Truth from (duration s, v command m/s, ω command rad/s) segments, smoothed like SPEC §7."""
+    rows = []
+    x = y = omega = speed = 0.0
+    theta, t = theta0, 0.0
+    alpha = 1.0 - math.exp(-dt / 0.3)
+    for duration, v_cmd, w_cmd in segments:
+        for _ in range(round(duration / dt)):
+            rows.append((t, x, y, theta, omega, speed, 0.2))
+            speed += alpha * (v_cmd - speed)
+            omega += alpha * (w_cmd - omega)
+            dx, dy, dtheta = exp_se2(speed * dt, 0.0, omega * dt)
+            c, s = math.cos(theta), math.sin(theta)
+            x, y, theta, t = x + c * dx - s * dy, y + s * dx + c * dy, wrap_angle(theta + dtheta), t + dt
+    return np.array(rows)
+
+
+def run_filter(truth: np.ndarray, rng: np.random.Generator, params: TargetFilterParams = PARAMS,
+               every: int = 10) -> tuple[TargetLIEKF, list[tuple[int, TargetEstimate, UpdateResult]]]:
+    """Predict at every truth tick (100 Hz), update every ``every`` ticks with σ = 2 cm fixes."""
+    liekf = TargetLIEKF(params)
+    log = []
+    for k, row in enumerate(truth):
+        liekf.predict(row[0])
+        if k % every == 0:
+            result = liekf.update(row[0], row[[1, 2, 6]] + rng.normal(0.0, SIGMA, 3), N_ISO)
+            log.append((k, liekf.estimate(), result))
+    return liekf, log
+
+
+def moving_filter(seed: int = 11) -> tuple[TargetLIEKF, np.ndarray]:
+    """A filter tracking a target that has been driving a gentle arc for 4 s (not held)."""
+    truth = scripted_truth([(4.0, 0.25, 0.4)])
+    liekf, _ = run_filter(truth, np.random.default_rng(seed))
+    assert not liekf.estimate().stopped
+    return liekf, truth[-1]
+
+
+def assert_same_estimate(a: TargetEstimate, b: TargetEstimate, tol: float = 1e-12) -> None:
+    np.testing.assert_allclose(a.position, b.position, rtol=0, atol=tol)
+    assert abs(wrap_angle(a.heading - b.heading)) <= tol
+    assert a.yaw_rate == pytest.approx(b.yaw_rate, abs=tol)
+    assert a.speed == pytest.approx(b.speed, abs=tol)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=0, atol=tol * max(1.0, np.abs(a.covariance).max()))
+    assert a.stopped == b.stopped
+
+
+# ---------------------------------------------------------------------------------- the maths
+
+
+def test_jacobian_matches_finite_differences_of_the_true_error_dynamics() -> None:
+    """dξ/dt of ξ = log(X̂⁻¹X) etc. (truth and estimate both flowing) equals A ξ for small ξ."""
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        estimate_state = (*rng.uniform(-3, 3, 2), rng.uniform(-math.pi, math.pi), rng.uniform(-1.6, 1.6),
+                          rng.uniform(0.0, 0.4), rng.uniform(-1, 1))
+        xi = rng.normal(0.0, 1e-5, 6)
+        truth_state = perturb(estimate_state, xi)
+        h = 1e-5
+        derivative = []
+        for sign in (1.0, -1.0):
+            e = make_estimate(*flow(estimate_state, sign * h))
+            derivative.append(error_state(e, *flow(truth_state, sign * h)))
+        d_xi = (derivative[0] - derivative[1]) / (2 * h)
+        A = jacobian(estimate_state[3], estimate_state[4])
+        # Second-order terms are O(|ξ|²) = 1e-10 against A ξ ~ 1e-5.
+        np.testing.assert_allclose(d_xi, A @ xi, rtol=0, atol=2e-9)
+        # The paper's sign convention (ξ = estimate − truth, same A) would not match.
+        assert np.abs(d_xi - A @ (-xi)).max() > 1e-6
+
+
+def test_measurement_jacobian_matches_finite_differences_of_the_innovation() -> None:
+    """z = [R̂ᵀ(y_xy − p̂); y_z − ẑ] of a noise-free fix of truth = estimate ⊕ ξ has dz/dξ = rows (0,1,5) of I₆."""
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        state = (*rng.uniform(-3, 3, 2), rng.uniform(-math.pi, math.pi), *rng.uniform(-1, 1, 3))
+        c, s = math.cos(state[2]), math.sin(state[2])
+
+        def innovation(xi: np.ndarray, state: tuple[float, ...] = state, c: float = c, s: float = s) -> np.ndarray:
+            tx, ty, _, _, _, tz = perturb(state, xi)
+            ex, ey = tx - state[0], ty - state[1]
+            return np.array([c * ex + s * ey, -s * ex + c * ey, tz - state[5]])
+
+        h = 1e-6
+        H = np.column_stack([(innovation(h * e) - innovation(-h * e)) / (2 * h) for e in np.eye(6)])
+        np.testing.assert_allclose(H, np.eye(6)[[0, 1, 5]], atol=1e-9)
+
+
+@pytest.mark.parametrize("coupled", [True, False])
+def test_discretize_matches_expm_and_van_loan(coupled: bool) -> None:
+    rng = np.random.default_rng(3)
+    cases = [(0.01, 0.0, 0.0), (0.01, 1e-9, 0.3), (0.01, 1.6, 0.36), (0.1, -1.6, 0.2), (0.5, 3.0, 0.1),
+             (1.0, 1.999, 0.2), (1.0, 2.001, 0.2), (2.0, -1.6, 0.3), (1e-6, 0.5, 0.1), (0.2, 40.0, 1.0)]
+    cases += [(float(10 ** rng.uniform(-4, 0.3)), float(rng.uniform(-3, 3)), float(rng.uniform(0, 0.5)))
+              for _ in range(40)]
+    for dt, omega, speed in cases:
+        q = rng.uniform(0.005, 0.5, 6) ** 2
+        Phi, Qd = discretize(dt, omega, speed, q, coupled)
+        A = jacobian(omega, speed)
+        if not coupled:
+            A[0, 4] = 0.0
+        _, Q_ref = van_loan(A, q, dt)
+        np.testing.assert_allclose(Phi, expm(A * dt), rtol=0, atol=1e-13)
+        np.testing.assert_allclose(Qd, Q_ref, rtol=0, atol=1e-13 * np.abs(Q_ref).max())
+        np.testing.assert_array_equal(Qd, Qd.T)
+
+
+def test_predict_matches_dense_reference() -> None:
+    """Mean by expm of the body twist, covariance Φ P Φᵀ + Q_d from expm/Van Loan."""
+    liekf, _ = moving_filter()
+    before = liekf.estimate()
+    dt = 0.037
+    liekf.predict(liekf.time + dt)
+    after = liekf.estimate()
+    X = pose_matrix(before.position[0], before.position[1], before.heading) @ expm(
+        hat(before.speed * dt, 0.0, before.yaw_rate * dt))
+    Phi, Q = van_loan(jacobian(before.yaw_rate, before.speed), np.square(PARAMS.process_std), dt)
+    np.testing.assert_allclose(after.position[:2], X[:2, 2], atol=1e-13)
+    assert after.heading == pytest.approx(math.atan2(X[1, 0], X[0, 0]), abs=1e-13)
+    assert (after.yaw_rate, after.speed, after.position[2]) == (before.yaw_rate, before.speed, before.position[2])
+    np.testing.assert_allclose(after.covariance, Phi @ before.covariance @ Phi.T + Q, atol=1e-15)
+    liekf.predict(liekf.time - 0.05)  # earlier than the state: a no-op
+    assert_same_estimate(liekf.estimate(), after, tol=0.0)
+
+
+def test_update_matches_dense_reference() -> None:
+    """Joseph-form update with S = H P Hᵀ + T N Tᵀ and X̂ ← X̂ exp(δ^), all with dense matrices."""
+    liekf, _ = moving_filter()
+    before = liekf.estimate()
+    rng = np.random.default_rng(4)
+    L = rng.normal(size=(3, 3))
+    N = 0.02**2 * (L @ L.T + 0.5 * np.eye(3))  # anisotropic, correlated
+    y = before.position + np.array([0.015, -0.01, 0.008])
+    result = liekf.update(liekf.time, y, N)
+    after = liekf.estimate()
+    assert result.accepted and result.reason is None and not result.reinitialized
+
+    theta = before.heading
+    c, s = math.cos(theta), math.sin(theta)
+    T = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    z = T @ (y - before.position)
+    H = np.eye(6)[[0, 1, 5]]
+    P = before.covariance
+    S = H @ P @ H.T + T @ N @ T.T
+    K = P @ H.T @ np.linalg.inv(S)
+    delta = K @ z
+    IKH = np.eye(6) - K @ H
+    P_ref = IKH @ P @ IKH.T + K @ T @ N @ T.T @ K.T
+    X = pose_matrix(before.position[0], before.position[1], theta) @ expm(hat(*delta[:3]))
+    assert result.nis == pytest.approx(float(z @ np.linalg.solve(S, z)), rel=1e-12)
+    np.testing.assert_allclose(after.position, [X[0, 2], X[1, 2], before.position[2] + delta[5]], atol=1e-14)
+    assert after.heading == pytest.approx(math.atan2(X[1, 0], X[0, 0]), abs=1e-14)
+    assert after.yaw_rate == pytest.approx(before.yaw_rate + delta[3], abs=1e-14)
+    assert after.speed == pytest.approx(max(0.0, before.speed + delta[4]), abs=1e-14)
+    np.testing.assert_allclose(after.covariance, P_ref, atol=1e-16)
+    assert np.linalg.eigvalsh(after.covariance).min() > 0.0
+
+
+def test_error_state_and_nees() -> None:
+    rng = np.random.default_rng(5)
+    L = rng.normal(size=(6, 6))
+    P = L @ L.T + np.eye(6)
+    state = (1.0, -2.0, 3.0, 0.3, 0.2, 0.1)
+    estimate = make_estimate(*state, P=P)
+    np.testing.assert_allclose(error_state(estimate, *state), np.zeros(6), atol=1e-15)
+    xi = np.array([0.3, -0.2, 2.5, 0.1, -0.05, 0.02])
+    np.testing.assert_allclose(error_state(estimate, *perturb(state, xi)), xi, atol=1e-12)
+    assert nees(estimate, *perturb(state, xi)) == pytest.approx(float(xi @ np.linalg.solve(P, xi)), rel=1e-10)
+
+
+# ---------------------------------------------------------------------------- behaviour
+
+
+def test_first_fix_starts_a_held_track_with_unknown_heading() -> None:
+    liekf = TargetLIEKF(PARAMS)
+    assert not liekf.initialized
+    N = np.diag([0.03**2, 0.02**2, 0.1**2])
+    result = liekf.update(3.0, np.array([1.0, 2.0, 0.3]), N)
+    assert result == UpdateResult(True, result.nis, None, True) and math.isnan(result.nis)
+    e = liekf.estimate()
+    assert liekf.initialized and liekf.time == 3.0 and e.stopped
+    np.testing.assert_array_equal(e.position, [1.0, 2.0, 0.3])
+    assert e.speed == 0.0 and e.yaw_rate == 0.0
+    assert e.covariance[2, 2] == pytest.approx(PARAMS.initial_std[2] ** 2)
+    assert e.covariance[5, 5] >= max(N[2, 2], PARAMS.initial_std[5] ** 2)
+    assert e.covariance[0, 0] >= N[0, 0] and e.covariance[1, 1] >= N[1, 1]
+    np.testing.assert_array_equal(e.velocity_xy, [0.0, 0.0])
+
+
+@pytest.mark.parametrize("heading", [2.0, -2.9, 0.1])
+def test_heading_comes_from_the_first_displacement(heading: float) -> None:
+    """From rest, whatever its heading (even opposite the θ̂ = 0 a lone fix starts with, which a
+    v̂ ≥ 0 filter could never turn around), the track leaves the hold on motion with the right heading."""
+    truth = scripted_truth([(0.5, 0.0, 0.0), (3.5, 0.2, 0.0)], theta0=heading)
+    for seed in range(5):
+        liekf, log = run_filter(truth, np.random.default_rng(100 + seed))
+        first = next(i for i, (_, e, _) in enumerate(log) if not e.stopped)
+        assert first * 0.1 < 0.5 + 1.0
+        for _, e, _ in log[first:]:
+            assert abs(wrap_angle(e.heading - heading)) < 3.0 * math.sqrt(e.covariance[2, 2])
+            assert e.speed >= 0.0
+        e = liekf.estimate()
+        assert abs(wrap_angle(e.heading - heading)) < math.radians(30.0)
+        assert e.speed == pytest.approx(0.2, abs=0.06)
+
+
+def stop_and_go(rotation: float) -> np.ndarray:
+    """6 s driving an arc, a 10 s stop (turning in place at ``rotation`` rad/s), 6 s driving."""
+    return scripted_truth([(6.0, 0.25, 0.3), (10.0, 0.0, rotation), (6.0, 0.25, -0.2)])
+
+
+def assert_reacquired(truth: np.ndarray, log: list[tuple[int, TargetEstimate, UpdateResult]], go: int) -> None:
+    """Within 3 s of driving again the heading error falls below 10°, and stays within 3σ after."""
+    after = [(k, e) for k, e, _ in log if k >= go]
+    first = next(k for k, e in after if not e.stopped and abs(wrap_angle(e.heading - truth[k, 3])) < math.radians(10))
+    assert first - go < 300
+    for k, e in after:
+        if k >= first:
+            assert abs(wrap_angle(e.heading - truth[k, 3])) < 3.0 * math.sqrt(e.covariance[2, 2])
+
+
+@pytest.mark.parametrize("pin", [0.01, PARAMS.zupt_yaw_rate_std])
+def test_zupt_through_a_10_s_stop(pin: float) -> None:
+    """ZUPT holds the track through a 10 s stop and the pin bounds the heading variance.
+
+    While held, nothing but the heading noise and the pinned yaw-rate prior reach θ, so its
+    variance grows by at most q_θ t + σ_pin² t²; without ZUPT it grows through the yaw-rate random
+    walk (> 0.7 rad by the end, SPEC §3 says ~2 rad with its settings). The heading is back within
+    10° within 3 s of driving again.
+    """
+    params = replace(PARAMS, zupt_yaw_rate_std=pin)
+    truth = stop_and_go(0.0)
+    stop_start, go_start = 600, 1600
+    q_theta = params.process_std[2] ** 2
+    for seed in range(8):
+        _, log = run_filter(truth, np.random.default_rng(200 + seed), params)
+        settled = [(k, e) for k, e, _ in log if stop_start + 150 <= k < go_start]  # v has decayed
+        assert np.mean([e.stopped for _, e in settled]) >= 0.9
+        assert all(not e.velocity_xy.any() for _, e in settled if e.stopped)
+        # Over every run of consecutive held updates (a rare false exit ends one), the heading
+        # variance grows at most as the held model allows.
+        run: list[tuple[int, TargetEstimate]] = []
+        longest = 0.0
+        for k, e in settled:
+            run = [*run, (k, e)] if e.stopped else []
+            if len(run) > 1:
+                (k0, e0), (k1, e1) = run[0], run[-1]
+                t = (k1 - k0) * 0.01
+                longest = max(longest, t)
+                var0 = e0.covariance[2, 2]
+                bound = var0 + q_theta * t + (pin * t) ** 2 + 2 * pin * t * math.sqrt(var0)
+                assert e1.covariance[2, 2] <= bound + 1e-12
+        assert longest > 3.0
+        assert_reacquired(truth, log, go_start)
+    _, log = run_filter(truth, np.random.default_rng(200), replace(params, zupt_enabled=False))
+    assert math.sqrt(next(e for k, e, _ in log if k >= go_start - 10).covariance[2, 2]) > 0.7
+
+
+@pytest.mark.parametrize("pin", [0.01, PARAMS.zupt_yaw_rate_std])
+def test_heading_is_reacquired_after_turning_in_place(pin: float) -> None:
+    """A stop that turns in place by 2.4 rad (unobservable while stopped): re-acquired on driving off."""
+    params = replace(PARAMS, zupt_yaw_rate_std=pin)
+    truth = scripted_truth([(6.0, 0.25, 0.3), (4.0, 0.0, 0.6), (6.0, 0.25, 0.0)])
+    for seed in range(8):
+        _, log = run_filter(truth, np.random.default_rng(300 + seed), params)
+        assert_reacquired(truth, log, 1000)
+
+
+def test_delayed_measurements_give_the_in_order_result() -> None:
+    """Out-of-order delivery within max_lag (stamps kept) ends in the in-order estimate to 1e-9."""
+    rng = np.random.default_rng(6)
+    truth = unicycle_truth(rng, 30.0)
+    fixes = [(row[0], row[[1, 2, 6]] + rng.normal(0.0, SIGMA, 3)) for row in truth[::10]]
+    delays = rng.uniform(0.0, 0.45, len(fixes))  # < max_lag_s = 0.5
+    in_order, late = TargetLIEKF(PARAMS), TargetLIEKF(PARAMS)
+    arrivals = sorted(((stamp + delay, stamp, y) for (stamp, y), delay in zip(fixes, delays, strict=True)),
+                      key=lambda item: item[0])
+    out_of_order = sum(1 for a, b in itertools.pairwise(arrivals) if b[1] < a[1])
+    assert out_of_order > 20
+    pending = iter(arrivals)
+    upcoming = next(pending, None)
+    fix_iter = iter(fixes)
+    next_fix = next(fix_iter, None)
+    t = 0.0
+    held_in_order = 0
+    for k in range(int(31.0 / 0.01)):
+        t = k * 0.01
+        in_order.predict(t)
+        late.predict(t)
+        while next_fix is not None and next_fix[0] <= t + 1e-12:
+            in_order.update(next_fix[0], next_fix[1], N_ISO)
+            held_in_order += in_order.estimate().stopped
+            next_fix = next(fix_iter, None)
+        while upcoming is not None and upcoming[0] <= t + 1e-12:
+            assert late.update(upcoming[1], upcoming[2], N_ISO).reason != "too_old"
+            upcoming = next(pending, None)
+    assert held_in_order > 10  # the sequence exercises ZUPT entries and exits
+    assert late.counters.counts.get("too_old", 0) == 0
+    assert in_order.time == late.time == t
+    assert_same_estimate(late.estimate(), in_order.estimate(), tol=1e-9)
+
+
+def test_refused_measurements_are_counted_and_leave_the_state_untouched() -> None:
+    liekf, row = moving_filter()
+    before = liekf.estimate()
+    y = row[[1, 2, 6]]
+    now = liekf.time
+    asymmetric = np.array([[1e-4, 5e-5, 0], [0, 1e-4, 0], [0, 0, 1e-4]])
+    bad_N = [np.full((3, 3), np.nan), np.diag([1e-4, -1e-4, 1e-4]), asymmetric]
+    cases = [
+        (now - PARAMS.max_lag_s - 0.01, y, N_ISO, "too_old"),
+        (now + PARAMS.future_tolerance_s + 0.01, y, N_ISO, "future"),
+        (now, np.array([np.nan, 0.0, 0.0]), N_ISO, "non_finite"),
+        (now, np.array([np.inf, 0.0, 0.0]), N_ISO, "non_finite"),
+        (math.nan, y, N_ISO, "non_finite"),
+        (now, y, bad_N[0], "non_finite"),
+        (now, y, bad_N[1], "bad_covariance"),
+        (now, y, bad_N[2], "bad_covariance"),
+    ]
+    for stamp, yy, N, reason in cases:
+        result = liekf.update(stamp, yy, N)
+        assert result.accepted is False and result.reason == reason and not result.reinitialized
+        assert_same_estimate(liekf.estimate(), before, tol=0.0)
+        assert liekf.time == now
+    counts = liekf.counters.counts
+    assert (counts["too_old"], counts["future"], counts["non_finite"], counts["bad_covariance"]) == (1, 1, 4, 2)
+    with pytest.raises(ValueError):
+        liekf.update(now, np.zeros(2), N_ISO)
+
+
+def test_outlier_is_gated_and_a_run_of_them_restarts_the_track() -> None:
+    liekf, _ = moving_filter()
+    before = liekf.estimate()
+    gate = chi2.ppf(PARAMS.gate_probability, 3)
+    jump = before.position + np.array([1.0, 0.0, 0.0])
+    result = liekf.update(liekf.time, jump, N_ISO)
+    assert result.reason == "gated" and not result.accepted and result.nis > gate
+    assert_same_estimate(liekf.estimate(), before, tol=0.0)
+    for i in range(1, PARAMS.lost_after_rejections):
+        liekf.predict(liekf.time + 0.1)
+        result = liekf.update(liekf.time, jump, N_ISO)
+        if i < PARAMS.lost_after_rejections - 1:
+            assert result.reason == "gated"
+    assert result.accepted and result.reinitialized
+    e = liekf.estimate()
+    np.testing.assert_array_equal(e.position, jump)
+    assert e.stopped
+    assert liekf.counters["gated"] == PARAMS.lost_after_rejections - 1 and liekf.counters["reinitialized"] == 1
+
+
+def test_outlier_during_a_stop_is_gated_and_rarely_ends_the_hold() -> None:
+    """A lone 1 m outlier while held is gated; the motion test clips it, so holds end after it
+    hardly more often than after a normal fix (the test's own false-alarm rate), and the track
+    stays on the target either way."""
+    truth = scripted_truth([(4.0, 0.25, 0.3), (6.0, 0.0, 0.0)])
+    exits = {True: 0, False: 0}
+    trials = 0
+    for seed in range(40):
+        rng = np.random.default_rng(400 + seed)
+        held, _ = run_filter(truth, rng)
+        if not held.estimate().stopped:  # a false exit just now (the test's 5 % false alarms)
+            continue
+        trials += 1
+        target = truth[-1, [1, 2, 6]]
+        direction = rng.uniform(-math.pi, math.pi)
+        noise = rng.normal(0.0, SIGMA, (4, 3))
+        for with_outlier in (True, False):
+            liekf = deepcopy(held)
+            liekf.predict(liekf.time + 0.1)
+            first = target + (np.array([math.cos(direction), math.sin(direction), 0.0]) if with_outlier else noise[0])
+            result = liekf.update(liekf.time, first, N_ISO)
+            assert (result.reason == "gated") == with_outlier
+            ended = False
+            for row in noise[1:]:
+                liekf.predict(liekf.time + 0.1)
+                liekf.update(liekf.time, target + row, N_ISO)
+                ended = ended or not liekf.estimate().stopped
+            exits[with_outlier] += ended
+            assert np.linalg.norm(liekf.estimate().position - target) < 0.05
+            assert liekf.counters["reinitialized"] == 0
+    assert trials >= 30 and exits[True] <= exits[False] + 4
+
+
+def test_frame_invariance() -> None:
+    """The same fixes in an odom frame yawed by ψ and shifted: estimates map by that transform, the
+    body-frame covariance is equal (once the heading is resolved; before, it is in the odom axes)."""
+    rng = np.random.default_rng(8)
+    truth = unicycle_truth(rng, 30.0)
+    psi = 2.3
+    shift = np.array([4.0, -7.0, 1.5])
+    c, s = math.cos(psi), math.sin(psi)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    G = np.eye(6)
+    G[:2, :2] = R[:2, :2]
+    a, b = TargetLIEKF(PARAMS), TargetLIEKF(PARAMS)
+    resolved = False
+    checked = 0
+    for k, row in enumerate(truth):
+        a.predict(row[0])
+        b.predict(row[0])
+        if k % 10:
+            continue
+        yaw = rng.uniform(-math.pi, math.pi)  # the Defender's attitude: N = R_i N_r R_iᵀ
+        Ri = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+        N_a = Ri @ np.diag([0.02, 0.03, 0.015]) ** 2 @ Ri.T
+        y_a = row[[1, 2, 6]] + rng.multivariate_normal(np.zeros(3), N_a)
+        ra = a.update(row[0], y_a, N_a)
+        rb = b.update(row[0], R @ y_a + shift, R @ N_a @ R.T)
+        assert ra.accepted == rb.accepted and ra.nis == pytest.approx(rb.nis, rel=1e-9, nan_ok=True)
+        ea, eb = a.estimate(), b.estimate()
+        resolved = resolved or not ea.stopped
+        np.testing.assert_allclose(eb.position, R @ ea.position + shift, atol=1e-9)
+        assert (eb.stopped, eb.speed) == (ea.stopped, pytest.approx(ea.speed, abs=1e-9))
+        assert eb.yaw_rate == pytest.approx(ea.yaw_rate, abs=1e-9)
+        if resolved:
+            assert abs(wrap_angle(eb.heading - ea.heading - psi)) < 1e-9
+            np.testing.assert_allclose(eb.covariance, ea.covariance, rtol=0, atol=1e-9 * np.abs(ea.covariance).max())
+            checked += 1
+        else:
+            np.testing.assert_allclose(eb.covariance, G @ ea.covariance @ G.T, rtol=0,
+                                       atol=1e-9 * np.abs(ea.covariance).max())
+    assert checked > 250 and a.counters["reinitialized"] == 0
+
+
+def test_aerial_profile_never_holds_once_moving() -> None:
+    """zupt_enabled False (Target 2): only the initial hold, left on motion, never re-entered."""
+    params = DefenderParams().target_aerial
+    truth = scripted_truth([(3.0, 0.25, 0.5), (3.0, 0.0, 0.0), (3.0, 0.2, 0.0)])
+    _, log = run_filter(truth, np.random.default_rng(9), params)
+    first_moving = next(i for i, (_, e, _) in enumerate(log) if not e.stopped)
+    assert first_moving < 15
+    assert not any(e.stopped for _, e, _ in log[first_moving:])
+
+
+# ----------------------------------------------------------------------- Monte Carlo consistency
+
+MC_RUNS = 20
+MC_DURATION_S = 40.0
+
+
+@pytest.fixture(scope="module")
+def monte_carlo() -> dict[str, float]:
+    """M = 20 runs (seeds 2000–2019, not used for tuning) of the SPEC §7 Target 1 profile.
+
+    Per-instant averages of NEES (6 dof) and NIS (3 dof) over the runs at each 10 Hz update, from
+    the first fix (no transient excluded, as SPEC §9's metric) and after 2 s.
+    """
+    nees_runs, nis_runs, squared, speeds, min_eig = [], [], [], [], math.inf
+    for seed in range(2000, 2000 + MC_RUNS):
+        rng = np.random.default_rng(seed)
+        truth = unicycle_truth(rng, MC_DURATION_S)
+        _, log = run_filter(truth, rng)
+        nees_runs.append([nees(e, *truth[k, 1:]) for k, e, _ in log])
+        nis_runs.append([r.nis for _, _, r in log])
+        for k, e, _ in log:
+            xi = error_state(e, *truth[k, 1:])
+            squared.append(xi[0] ** 2 + xi[1] ** 2 + xi[5] ** 2)
+            speeds.append(e.speed)
+            min_eig = min(min_eig, float(np.linalg.eigvalsh(e.covariance).min()))
+    nees_avg = np.mean(nees_runs, axis=0)
+    nis_avg = np.nanmean(np.array(nis_runs, dtype=float)[:, 1:], axis=0)  # the first fix has no NIS
+    low6, high6 = chi2.ppf([0.025, 0.975], MC_RUNS * 6) / MC_RUNS
+    low3, high3 = chi2.ppf([0.025, 0.975], MC_RUNS * 3) / MC_RUNS
+    nees_in = (nees_avg >= low6) & (nees_avg <= high6)
+    nis_in = (nis_avg >= low3) & (nis_avg <= high3)
+    return {
+        "nees_in_band": float(nees_in.mean()),
+        "nees_in_band_after_2s": float(nees_in[20:].mean()),
+        "nis_in_band": float(nis_in.mean()),
+        "nees_mean": float(np.mean(nees_runs)),
+        "nis_mean": float(np.nanmean(np.array(nis_runs, dtype=float))),
+        "rmse_3d": math.sqrt(float(np.mean(squared))),
+        "min_speed": float(min(speeds)),
+        "min_eigenvalue": min_eig,
+    }
+
+
+def test_monte_carlo_nis_is_consistent_and_rmse_meets_the_target(monte_carlo: dict[str, float]) -> None:
+    print(monte_carlo)
+    assert monte_carlo["nis_in_band"] >= 0.90
+    assert 2.7 <= monte_carlo["nis_mean"] <= 3.3
+    assert monte_carlo["rmse_3d"] <= 0.026  # project target; the raw fix error is 0.035 m
+    assert monte_carlo["min_speed"] >= 0.0 and monte_carlo["min_eigenvalue"] > 0.0
+
+
+def test_monte_carlo_nees_level(monte_carlo: dict[str, float]) -> None:
+    """Guard on the NEES level reached (≈ 0.6 of instants in band, mean ≈ 6.7; see the report)."""
+    assert 5.0 <= monte_carlo["nees_mean"] <= 8.0
+    assert monte_carlo["nees_in_band"] >= 0.45
+
+
+@pytest.mark.xfail(strict=True, reason="NEES in band at ~60 % of instants, not 90 %: the random-walk (ω, v) model "
+                   "cannot follow SPEC §7's smoothed command steps and stop/go switches (an oracle stop "
+                   "detector reaches ~74 %); see the LIEKF report")
+def test_monte_carlo_nees_in_band_at_90_percent(monte_carlo: dict[str, float]) -> None:
+    assert monte_carlo["nees_in_band"] >= 0.90
