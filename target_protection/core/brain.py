@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -35,7 +35,9 @@ from target_protection.core.mission import MissionInputs, PhaseManager
 from target_protection.core.params import DefenderParams
 from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps, own_angular_rate
 from target_protection.core.types import Command, Counters, Odometry, Phase, SensorScan, TargetEstimate, Vector
+from target_protection.core.validation import ParameterError
 
+RUNTIME_SECTIONS = ("encirclement", "neutralization")  # parameter sections changeable while running
 _ODOMETRY_HISTORY_S = 1.0  # odometry kept to place delayed scans at their capture pose
 _ENCIRCLED = {Phase.PHASE1: "ground", Phase.PHASE2: "intruder", Phase.NEUTRALIZATION: "intruder",
               Phase.DONE: "intruder"}
@@ -165,6 +167,18 @@ class DefenderBrain:
     def phase(self) -> Phase:
         return self.mission.phase
 
+    def reconfigure(self, params: DefenderParams) -> None:
+        """Apply new parameters at runtime. Only the controller's sections (``RUNTIME_SECTIONS``) may
+        change: filters, flocking and mission logic hold state built from theirs. Raises
+        :class:`ParameterError` (naming the key) and keeps the old parameters otherwise."""
+        params.validate()
+        for section in fields(params):
+            changed = getattr(params, section.name) != getattr(self.params, section.name)
+            if changed and section.name not in RUNTIME_SECTIONS:
+                raise ParameterError(section.name, "fixed at startup (restart the Defender to change it)")
+        self.params = params
+        self.mission.arrival_radius = params.flocking.arrival_factor * params.encirclement.r_min
+
     # ------------------------------------------------------------------ internals
     def _pose_at(self, stamp: float) -> Odometry | None:
         """The odometry sample at or just before a scan's capture stamp."""
@@ -259,13 +273,12 @@ class DefenderBrain:
                 return None
             enc = self.params.encirclement
             height = enc.height_over_ground if returning else enc.height_over_intruder
-            # Navigational feedback toward this Defender's own point of the r_min circle (its current
-            # bearing from the target), not the centre: Defenders arriving from one side then spread
-            # around the circle instead of queueing behind the first one in the α-lattice.
-            offset = own.position[:2] - goal.position[:2]
-            distance = math.hypot(offset[0], offset[1])
-            rim = offset * (enc.r_min / distance) if distance > 1e-6 else np.zeros(2)
-            goal_point = np.array([goal.position[0] + rim[0], goal.position[1] + rim[1], goal.position[2] + height])
+            # Navigational feedback toward a point of the r_min circle, not the centre, turned from this
+            # Defender's bearing toward the middle of its free arc between seen neighbours: Defenders
+            # arriving from one side spread around the circle instead of stalling against the α-repulsion
+            # of the first one there.
+            rim_x, rim_y = self.flocking.rim_goal(own.position[:2], goal.position[:2], enc.r_min)
+            goal_point = np.array([rim_x, rim_y, goal.position[2] + height])
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
             flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)
             return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity)

@@ -102,3 +102,40 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "", base: 
         except ParameterError as error:
             raise ParameterError(prefix + error.key, error.message) from None
     return result
+
+
+def deep_merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """``update`` over ``base``: nested mappings merge, other values (lists too) replace."""
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def dotted_to_nested(overrides: Mapping[str, object]) -> dict[str, Any]:
+    """``{"sensors.noise_std": 0}`` → ``{"sensors": {"noise_std": 0}}`` (merged in order)."""
+    nested: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if not isinstance(key, str) or not key or any(not part for part in key.split(".")):
+            raise ParameterError(str(key), "override keys must be dotted names like sensors.noise_std")
+        node: Any = value
+        for part in reversed(key.split(".")):
+            node = {part: node}
+        nested = deep_merge(nested, node)
+    return nested
+
+
+def flatten_dataclass(instance: Any, prefix: str = "") -> dict[str, Any]:
+    """A (nested) dataclass instance as ``{"dotted.name": value}`` (the inverse of
+    :func:`dotted_to_nested` + :func:`from_mapping`); tuples stay tuples."""
+    flat: dict[str, Any] = {}
+    for f in fields(instance):
+        value = getattr(instance, f.name)
+        if is_dataclass(value):
+            flat.update(flatten_dataclass(value, f"{prefix}{f.name}."))
+        else:
+            flat[f"{prefix}{f.name}"] = value
+    return flat

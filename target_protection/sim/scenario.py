@@ -26,6 +26,8 @@ import yaml
 from target_protection.core.params import DefenderParams
 from target_protection.core.validation import (
     ParameterError,
+    deep_merge,
+    dotted_to_nested,
     from_mapping,
     require_int_at_least,
     require_non_negative,
@@ -187,30 +189,6 @@ def resolve_scenario(name_or_path: str, relative_to: Path | None = None) -> Path
         if path.is_file():
             return path
     raise FileNotFoundError(f"unknown scenario {name_or_path!r} (known: {', '.join(available_scenarios())})")
-
-
-def deep_merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
-    """``update`` over ``base``: nested mappings merge, other values (lists too) replace."""
-    merged = dict(base)
-    for key, value in update.items():
-        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
-            merged[key] = deep_merge(merged[key], value)
-        else:
-            merged[key] = value
-    return merged
-
-
-def dotted_to_nested(overrides: Mapping[str, object]) -> dict[str, Any]:
-    """``{"sensors.noise_std": 0}`` → ``{"sensors": {"noise_std": 0}}`` (merged in order)."""
-    nested: dict[str, Any] = {}
-    for key, value in overrides.items():
-        if not isinstance(key, str) or not key or any(not part for part in key.split(".")):
-            raise ParameterError(str(key), "override keys must be dotted names like sensors.noise_std")
-        node: Any = value
-        for part in reversed(key.split(".")):
-            node = {part: node}
-        nested = deep_merge(nested, node)
-    return nested
 
 
 def _read(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:

@@ -1,0 +1,1 @@
+"""ROS 2 Jazzy nodes: thin rclpy wrappers over the core (the only package that imports rclpy)."""

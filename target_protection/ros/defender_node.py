@@ -1,0 +1,165 @@
+"""Defender node: one drone's :class:`~target_protection.core.brain.DefenderBrain` on ROS 2.
+
+The node only converts messages and calls the brain. It subscribes to nothing but its own
+namespace's ``odom`` and ``sensing/*`` (and ``/clock`` through ``use_sim_time``), and publishes
+``cmd/*``, ``estimate/*`` and ``mission/*`` (topic table: :mod:`target_protection.io.topics`).
+
+Timing: every odometry message is one control tick at its stamp. Before stepping, the node hands
+the brain every buffered scan whose stamp is older than that odometry: the three sensing topics of a
+scan share its capture stamp and may arrive in any order, so a scan is complete once a newer
+odometry sample has arrived (the brain processes it at its capture stamp regardless). No wall-clock
+timer drives any logic.
+
+Parameters: every field of :class:`~target_protection.core.params.DefenderParams` under its dotted
+name (``encirclement.k_phi``), declared with a descriptor, loadable from ``config/defender.yaml``
+with ``--params-file``. The set is validated at startup (a bad value: a message and exit status 2)
+and on every change (refused with the reason, old value kept). Only the controller's sections
+(``encirclement.*``, ``neutralization.*``) change at runtime; the others are read-only.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.context import Context
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from target_protection.core.brain import RUNTIME_SECTIONS, DefenderBrain
+from target_protection.core.params import DefenderParams
+from target_protection.core.types import Phase
+from target_protection.core.validation import ParameterError, dotted_to_nested, flatten_dataclass, from_mapping
+from target_protection.io import messages as msgconv
+from target_protection.io import topics
+from target_protection.io.messages import Messages, RclpyTypes
+
+
+def _ros_value(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _core_value(value: Any) -> Any:
+    return tuple(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") else value
+
+
+class DefenderNode(Node):  # type: ignore[misc]
+    """Wraps one DefenderBrain; ``name`` is the Defender (and its namespace)."""
+
+    def __init__(self, name: str, *, context: Context | None = None,
+                 parameter_overrides: Sequence[Parameter] | None = None) -> None:
+        super().__init__("defender", namespace=topics.check_namespace(name), context=context,
+                         parameter_overrides=list(parameter_overrides or []))
+        self.defender = name
+        self._declare_parameters()
+        self.brain = DefenderBrain(self._parameters_from_ros({}))
+        self._messages = Messages(RclpyTypes())
+        self._frames = {t: (topics.frame(t.frame_id, name), topics.frame(t.child_frame_id, name))
+                        for t in topics.DEFENDER_TOPICS}
+        self._pending: dict[int, dict[str, Any]] = {}  # scan stamp (ns) → its sensing messages
+        self._published_phase: Phase | None = None
+        self._published_transitions = 0
+        types = RclpyTypes()
+        self._pub = {t.name: self.create_publisher(types.get(t.type_name), t.name, topics.rclpy_qos(t.qos))
+                     for t in topics.DEFENDER_TOPICS if t.direction is topics.Direction.OUT}
+        sensor = topics.rclpy_qos(topics.QosKind.SENSOR_DATA)
+        self.create_subscription(types.get(topics.ODOM.type_name), topics.ODOM.name, self._on_odometry, sensor)
+        for topic in (topics.SENSING_TARGET_GROUND, topics.SENSING_INTRUDER, topics.SENSING_FRIENDLIES):
+            self.create_subscription(types.get(topic.type_name), topic.name,
+                                     lambda message, key=topic.name: self._on_sensing(key, message), sensor)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    # ---------------------------------------------------------------- parameters
+    def _declare_parameters(self) -> None:
+        for key, value in flatten_dataclass(DefenderParams()).items():
+            read_only = key.split(".")[0] not in RUNTIME_SECTIONS
+            descriptor = ParameterDescriptor(description=f"DefenderParams.{key} (SI units; see core/params.py)",
+                                             read_only=read_only)
+            self.declare_parameter(key, _ros_value(value), descriptor)
+
+    def _parameters_from_ros(self, changes: dict[str, Any]) -> DefenderParams:
+        current = {key: _core_value(self.get_parameter(key).value) for key in flatten_dataclass(DefenderParams())}
+        current.update(changes)
+        return from_mapping(DefenderParams, dotted_to_nested(current))
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        try:
+            self.brain.reconfigure(self._parameters_from_ros({p.name: _core_value(p.value) for p in parameters}))
+        except ParameterError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    # ---------------------------------------------------------------- inputs
+    def _on_sensing(self, key: str, message: Any) -> None:
+        stamp = msgconv.to_nanoseconds(msgconv.stamp_of(message))
+        self._pending.setdefault(stamp, {})[key] = message
+
+    def _on_odometry(self, message: Any) -> None:
+        odometry = msgconv.to_odometry(message)
+        now = msgconv.to_nanoseconds(odometry.stamp)
+        self.brain.on_odometry(odometry)
+        for stamp in sorted(s for s in self._pending if s < now):
+            parts = self._pending.pop(stamp)
+            self.brain.on_scan(msgconv.to_scan(msgconv.from_nanoseconds(stamp), parts.get("sensing/target_ground"),
+                                               parts.get("sensing/intruder"), parts.get("sensing/friendlies")))
+        command = self.brain.step(odometry.stamp)
+        if command is not None:
+            position, velocity = self._messages.command(command, self._frames[topics.CMD_POSITION][0])
+            self._pub["cmd/position"].publish(position)
+            self._pub["cmd/velocity"].publish(velocity)
+        self._publish_telemetry(odometry.stamp)
+
+    # ---------------------------------------------------------------- outputs
+    def _publish_telemetry(self, t: float) -> None:
+        telemetry = self.brain.telemetry(t)
+        for topic, estimate in ((topics.ESTIMATE_TARGET_GROUND, telemetry.target_ground),
+                                (topics.ESTIMATE_INTRUDER, telemetry.intruder)):
+            if estimate is not None:
+                self._pub[topic.name].publish(self._messages.estimate(estimate, *self._frames[topic]))
+        gaps_frame = self._frames[topics.ESTIMATE_PHASE_GAPS][0]
+        self._pub[topics.ESTIMATE_PHASE_GAPS.name].publish(
+            self._messages.gaps(t, telemetry.gaps, telemetry.n_neighbours, gaps_frame))
+        transitions = self.brain.mission.transitions
+        for transition in transitions[self._published_transitions:]:
+            self._pub[topics.MISSION_TRANSITION.name].publish(self._messages.transition(transition))
+            self.get_logger().info(f"{transition.from_phase.value} -> {transition.to_phase.value} "
+                                   f"({transition.cause}) at t={transition.t:.2f} s")
+        self._published_transitions = len(transitions)
+        if telemetry.phase is not self._published_phase:
+            self._pub[topics.MISSION_PHASE.name].publish(self._messages.phase(telemetry.phase))
+            self._published_phase = telemetry.phase
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``defender --name d1 [--ros-args --params-file config/defender.yaml ...]``."""
+    import argparse
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    ros_args = args[args.index("--ros-args"):] if "--ros-args" in args else []
+    own = args[: len(args) - len(ros_args)]
+    parser = argparse.ArgumentParser(prog="defender", description="One Defender's node (its own namespace).")
+    parser.add_argument("--name", required=True, help="Defender name and namespace, e.g. d1")
+    options = parser.parse_args(own)
+    rclpy.init(args=["defender", *ros_args])
+    try:
+        node = DefenderNode(options.name, parameter_overrides=[Parameter("use_sim_time", value=True)])
+    except (ParameterError, InvalidParameterTypeException, InvalidParameterValueException) as error:
+        print(f"defender {options.name}: invalid parameter: {error}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
