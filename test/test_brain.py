@@ -22,8 +22,8 @@ CORE_DIR = Path(core.__file__).parent
 
 
 def test_brain_inputs_are_only_own_odometry_and_own_scans() -> None:
-    """Every public input method takes only own odometry, own relative scans or a time."""
-    allowed = {Odometry, SensorScan, float}
+    """Every public method takes only own odometry, own relative scans, a time or its own configuration."""
+    allowed = {Odometry, SensorScan, float, DefenderParams}
     for name, method in inspect.getmembers(DefenderBrain, inspect.isfunction):
         if name.startswith("_"):
             continue

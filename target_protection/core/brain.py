@@ -138,7 +138,8 @@ class DefenderBrain:
 
     # ------------------------------------------------------------------ tick
     def step(self, t: float) -> Command | None:
-        """Control tick at time ``t`` (s): predict, decide, command. None until odometry arrives."""
+        """Control tick at time ``t`` (s): predict, decide, command (every tick once odometry has
+        arrived, so that a node publishes one set-point per odometry sample; None before)."""
         if not self._odometry:
             return None
         own = self._odometry[-1]
@@ -152,9 +153,14 @@ class DefenderBrain:
             self.gap_filter.predict(dt, own_rate, self._nominal_rate)
         self._advance_mission(t, False, None, own.position, ground, intruder)
         command = self._command(t, own, ground, intruder)
-        if command is not None:
-            self._last_command = command
-        return self._last_command
+        if command is None:
+            # Nothing to steer by (no estimate yet, or a target lost): keep the last set-point, or
+            # hold where the Defender is (on the ground before takeoff).
+            last = self._last_command
+            command = Command(t, last.position, np.zeros(3)) if last is not None else Command(
+                t, own.position.copy(), np.zeros(3))
+        self._last_command = command
+        return command
 
     def telemetry(self, t: float) -> Telemetry:
         ground = self.ground.estimate() if self.ground.initialized else None

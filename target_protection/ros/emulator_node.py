@@ -1,0 +1,255 @@
+"""Emulator node: the simulated lab (SPEC §7) on ROS 2, standing in for Vicon and the vehicles.
+
+It runs :class:`~target_protection.sim.world.World`, publishes ``/clock`` (the emulator *is* the
+clock: a wall timer paces it at ``rate`` sim seconds per wall second), every Defender's ``odom`` and
+``sensing/*`` (sensor-data QoS), the ground truth on ``/truth/*`` (for recording and metrics only;
+no Defender subscribes to it) and a ``/truth/markers`` MarkerArray of the scene for RViz/Foxglove,
+and consumes every Defender's ``cmd/position`` + ``cmd/velocity``.
+
+Tick k at sim time t: step the world with the commands stamped t that have arrived (a Defender
+whose command is late holds its previous one, and the tick counts as *late*), then publish the new
+state. With ``rate == 0`` the emulator runs in lock-step: it steps as soon as every active
+Defender's command for t has arrived (or after ``lockstep_timeout_s`` of wall time), which is as fast
+as the Defenders allow and makes ROS runs comparable with headless ones.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+from target_protection.core.types import Command
+from target_protection.io import messages as msgconv
+from target_protection.io import topics
+from target_protection.io.messages import Messages, RclpyTypes
+from target_protection.sim.scenario import Scenario
+from target_protection.sim.world import World
+
+MARKER_PERIOD_TICKS = 10  # 10 Hz scene markers
+
+
+class TickStats:
+    """Per Defender: on-time commands and sensor-to-command latency (wall seconds)."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        self.on_time = dict.fromkeys(names, 0)
+        self.late = dict.fromkeys(names, 0)
+        self.latency: dict[str, list[float]] = {name: [] for name in names}
+
+    def summary(self) -> dict[str, Any]:
+        result: dict[str, Any] = {}
+        for name in self.on_time:
+            ticks = self.on_time[name] + self.late[name]
+            latency = np.asarray(self.latency[name]) * 1e3
+            result[name] = {
+                "ticks": ticks,
+                "on_time_fraction": self.on_time[name] / ticks if ticks else None,
+                "latency_median_ms": float(np.median(latency)) if latency.size else None,
+                "latency_p99_ms": float(np.percentile(latency, 99)) if latency.size else None,
+            }
+        return result
+
+
+class EmulatorNode(Node):  # type: ignore[misc]
+    def __init__(self, scenario: Scenario, seed: int, *, rate: float = 1.0, lockstep_timeout_s: float = 2.0,
+                 context: Context | None = None) -> None:
+        super().__init__("emulator", context=context)
+        self.world = World(scenario, seed)
+        self.rate = rate
+        self.finished = False
+        self.stats = TickStats(self.world.defender_names)
+        self._lockstep_timeout = lockstep_timeout_s
+        self._messages = Messages(RclpyTypes())
+        types = RclpyTypes()
+        self._types = types
+
+        def publisher(topic: topics.Topic, ns: str = "") -> Any:
+            return self.create_publisher(types.get(topic.type_name), topics.topic_name(topic, ns),
+                                         topics.rclpy_qos(topic.qos))
+
+        self._truth = {t.name: publisher(t) for t in topics.TRUTH_TOPICS if not t.per_defender}
+        self._markers = self.create_publisher(types.get("visualization_msgs/msg/MarkerArray"), "/truth/markers",
+                                              topics.rclpy_qos(topics.QosKind.RELIABLE))
+        self._out: dict[str, dict[str, Any]] = {}
+        self._positions: dict[str, dict[int, Any]] = {}
+        self._velocities: dict[str, dict[int, Any]] = {}
+        for name in self.world.defender_names:
+            own = [t for t in topics.DEFENDER_TOPICS if t.direction is topics.Direction.IN]
+            own += [t for t in topics.TRUTH_TOPICS if t.per_defender]
+            self._out[name] = {t.name: publisher(t, name) for t in own}
+            self._positions[name], self._velocities[name] = {}, {}
+            for topic, store in ((topics.CMD_POSITION, self._positions[name]),
+                                 (topics.CMD_VELOCITY, self._velocities[name])):
+                self.create_subscription(types.get(topic.type_name), topics.topic_name(topic, name),
+                                         lambda m, s=store, n=name: self._on_command(n, s, m),
+                                         topics.rclpy_qos(topic.qos))
+        self._published_at = 0.0
+        self._events = 0
+        self._publish_state()
+        period = 0.001 if rate == 0 else self.world.dt / rate
+        self._timer = self.create_timer(period, self._on_timer)
+
+    # ---------------------------------------------------------------- commands
+    def _on_command(self, name: str, store: dict[int, Any], message: Any) -> None:
+        store[msgconv.to_nanoseconds(msgconv.stamp_of(message))] = message
+        now = msgconv.to_nanoseconds(self.world.t)
+        if now in self._positions[name] and now in self._velocities[name]:
+            self.stats.latency[name].append(time.perf_counter() - self._published_at)
+            if self.rate == 0 and self._all_commands_in(now):
+                self._tick()
+
+    def _all_commands_in(self, now: int) -> bool:
+        return all(now in self._positions[n] and now in self._velocities[n] for n in self.world.active_defenders())
+
+    def _on_timer(self) -> None:
+        if self.rate == 0 and time.perf_counter() - self._published_at < self._lockstep_timeout:
+            return
+        self._tick()
+
+    def _tick(self) -> None:
+        if self.finished:
+            return
+        now = msgconv.to_nanoseconds(self.world.t)
+        commands: dict[str, Command] = {}
+        for name in self.world.active_defenders():
+            positions, velocities = self._positions[name], self._velocities[name]
+            if now in positions and now in velocities:
+                commands[name] = msgconv.to_command(positions[now], velocities[now])
+                self.stats.on_time[name] += 1
+            else:
+                self.stats.late[name] += 1
+            for store in (positions, velocities):
+                for stamp in [s for s in store if s <= now]:
+                    del store[stamp]
+        self.world.step(commands)
+        self._publish_state()
+        if self.world.outcome is not None:
+            self.finished = True
+            document = {"event": "outcome", "outcome": self.world.outcome, "t": self.world.t}
+            self._truth[topics.TRUTH_EVENTS.name].publish(self._messages.string(json.dumps(document)))
+
+    # ---------------------------------------------------------------- state
+    def _publish_state(self) -> None:
+        world, m = self.world, self._messages
+        t = world.t
+        self._truth[topics.CLOCK_TOPIC.name].publish(m.clock(t))
+        truth = world.truth
+        self._truth[topics.TRUTH_TARGET_GROUND.name].publish(m.nav_odometry(
+            msgconv.planar_body_content(t, truth.ground_position, truth.ground_heading, truth.ground_speed,
+                                        truth.ground_yaw_rate), "world", "target_ground"))
+        if truth.intruder_present:
+            self._truth[topics.TRUTH_INTRUDER.name].publish(m.nav_odometry(
+                msgconv.moving_point_content(t, truth.intruder_position, truth.intruder_velocity), "world",
+                "intruder"))
+        for event_t, event in world.event_log[self._events:]:
+            document = {"event": event, "t": event_t}
+            self._truth[topics.TRUTH_EVENTS.name].publish(m.string(json.dumps(document)))
+        self._events = len(world.event_log)
+        index = {name: i for i, name in enumerate(world.defender_names)}
+        for name in world.active_defenders():
+            out, i = self._out[name], index[name]
+            odometry = world.odometry(name)
+            transform = truth.odom_from_world[i]
+            yaw = float(np.arctan2(odometry.rotation[1, 0], odometry.rotation[0, 0]) - transform[3])
+            out[topics.TRUTH_POSE.name].publish(
+                m.pose_stamped(msgconv.pose_content(t, truth.defender_positions[i], yaw), "world"))
+            out[topics.TRUTH_ODOM_FROM_WORLD.name].publish(m.transform_stamped(
+                msgconv.transform_content(t, transform), topics.frame("{ns}/odom", name), "world"))
+            out[topics.ODOM.name].publish(m.odometry(odometry, f"{name}/odom", f"{name}/base_link"))
+            for scan in world.scans(name):
+                ground, intruder, friendlies = m.scan(scan, f"{name}/base_link")
+                if ground is not None:
+                    out[topics.SENSING_TARGET_GROUND.name].publish(ground)
+                if intruder is not None:
+                    out[topics.SENSING_INTRUDER.name].publish(intruder)
+                out[topics.SENSING_FRIENDLIES.name].publish(friendlies)
+        if world.tick % MARKER_PERIOD_TICKS == 0:
+            self._markers.publish(self._scene_markers(truth))
+        self._published_at = time.perf_counter()
+
+    def _scene_markers(self, truth: Any) -> Any:
+        Marker = self._types.get("visualization_msgs/msg/Marker")
+        MarkerArray = self._types.get("visualization_msgs/msg/MarkerArray")
+        header = self._messages.header(truth.t, "world")
+        bodies = [("target_ground", truth.ground_position, (0.1, 0.8, 0.1), 0.3)]
+        if truth.intruder_present:
+            bodies.append(("intruder", truth.intruder_position, (0.9, 0.1, 0.1), 0.15))
+        for name, position in zip(self.world.defender_names, truth.defender_positions, strict=True):
+            if np.isfinite(position).all():
+                bodies.append((name, position, (0.1, 0.3, 0.9), 0.12))
+        markers = []
+        for ident, (name, position, colour, size) in enumerate(bodies):
+            marker = Marker()
+            marker.header = header
+            marker.ns = name
+            marker.id = ident
+            marker.type = Marker.SPHERE
+            marker.action = Marker.ADD
+            marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = (float(v) for v in position)
+            marker.pose.orientation.w = 1.0
+            marker.scale.x = marker.scale.y = marker.scale.z = size
+            marker.color.r, marker.color.g, marker.color.b = colour
+            marker.color.a = 1.0
+            markers.append(marker)
+        return MarkerArray(markers=markers)
+
+
+def spin_until_finished(node: EmulatorNode, executor: Any, wall_timeout_s: float | None = None) -> None:
+    """Spin until the scenario's outcome (or the wall timeout) and a last flush of its messages."""
+    started = time.monotonic()
+    while rclpy.ok(context=node.context) and not node.finished:
+        executor.spin_once(timeout_sec=0.1)
+        if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
+            break
+    for _ in range(20):
+        executor.spin_once(timeout_sec=0.01)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``emulator_node --scenario paper --seed 0 [--rate 1] [--stats FILE]``."""
+    import argparse
+
+    from target_protection.core.validation import ParameterError
+    from target_protection.sim.scenario import load_scenario
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    ros_args = args[args.index("--ros-args"):] if "--ros-args" in args else []
+    parser = argparse.ArgumentParser(prog="emulator_node", description="The simulated lab on ROS 2.")
+    parser.add_argument("--scenario", default="paper")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0: lock-step)")
+    parser.add_argument("--stats", help="write per-Defender tick statistics (JSON) here at the end")
+    options = parser.parse_args(args[: len(args) - len(ros_args)])
+    try:
+        scenario = load_scenario(options.scenario)
+    except (ParameterError, FileNotFoundError) as error:
+        print(f"emulator_node: error: {error}", file=sys.stderr)
+        return 2
+    if options.rate < 0:
+        print("emulator_node: error: --rate must be >= 0", file=sys.stderr)
+        return 2
+    rclpy.init(args=["emulator_node", *ros_args])
+    node = EmulatorNode(scenario, options.seed, rate=options.rate)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        spin_until_finished(node, executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if options.stats:
+            Path(options.stats).write_text(json.dumps(node.stats.summary(), indent=2) + "\n")
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
