@@ -27,22 +27,10 @@ def _write_json(path: Path, document: Any) -> None:
     path.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
 
 
-def _parse_overrides(items: Sequence[str]) -> dict[str, object]:
-    import yaml
-
-    overrides: dict[str, object] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise UsageError(f"--param expects KEY=VALUE, got {item!r}")
-        overrides[key] = yaml.safe_load(text)
-    return overrides
-
-
 def _load(args: argparse.Namespace) -> Any:
-    from target_protection.sim.scenario import load_scenario
+    from target_protection.sim.scenario import load_scenario, parse_overrides
 
-    return load_scenario(args.scenario, _parse_overrides(args.param))
+    return load_scenario(args.scenario, parse_overrides(args.param))
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -87,6 +75,32 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_swarm(args: argparse.Namespace) -> int:
+    from target_protection.analysis.figures import write_figures
+    from target_protection.analysis.metrics import compute_metrics
+    from target_protection.analysis.summary import format_run_summary
+    from target_protection.io.bag import read_log
+    from target_protection.ros.swarm import run_swarm
+
+    scenario = _load(args)
+    if args.rate < 0:
+        raise UsageError("--rate must be >= 0")
+    out = Path(args.out)
+    if (out / "bag").exists():
+        raise UsageError(f"{out / 'bag'} exists: choose a new --out")
+    record = run_swarm(args.scenario, args.param, scenario, args.seed, out, args.rate, args.wall_timeout)
+    _write_json(out / "launch.json", record)
+    log = read_log(out / "bag")
+    metrics = compute_metrics(log)
+    metrics["ros"] = {key: record.get(key) for key in ("rate", "pids", "tick_stats", "wall_time_s", "messages")}
+    _write_json(out / "metrics.json", metrics)
+    if not args.no_figures:
+        write_figures(log, out / "figures")
+    print(format_run_summary(metrics))
+    print(f"wrote {out / 'bag'}, {out / 'metrics.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="target-protection",
@@ -113,6 +127,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     p.add_argument("--out", required=True)
     p.set_defaults(handler=cmd_campaign)
+
+    p = sub.add_parser("swarm", help="the emulator and one ROS 2 process per Defender, recorded to DIR/bag")
+    scenario_args(p)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0: lock-step, fastest)")
+    p.add_argument("--wall-timeout", type=float, default=None, help="give up after this many wall seconds")
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(handler=cmd_swarm)
 
     p = sub.add_parser("bench", help="timings of the core and the headless simulator, as JSON")
     p.add_argument("--seed", type=int, default=0)

@@ -95,7 +95,7 @@ class EmulatorNode(Node):  # type: ignore[misc]
                                          topics.rclpy_qos(topic.qos))
         self._published_at = 0.0
         self._events = 0
-        self._publish_state()
+        self._started = False
         period = 0.001 if rate == 0 else self.world.dt / rate
         self._timer = self.create_timer(period, self._on_timer)
 
@@ -105,13 +105,25 @@ class EmulatorNode(Node):  # type: ignore[misc]
         now = msgconv.to_nanoseconds(self.world.t)
         if now in self._positions[name] and now in self._velocities[name]:
             self.stats.latency[name].append(time.perf_counter() - self._published_at)
-            if self.rate == 0 and self._all_commands_in(now):
+            if self.rate == 0 and self._started and self._all_commands_in(now):
                 self._tick()
 
     def _all_commands_in(self, now: int) -> bool:
         return all(now in self._positions[n] and now in self._velocities[n] for n in self.world.active_defenders())
 
+    def _ready(self) -> bool:
+        """Every Defender subscribes to its odometry and publishes commands (DDS matched)."""
+        return all(self.count_subscribers(topics.topic_name(topics.ODOM, n)) > 0
+                   and self.count_publishers(topics.topic_name(topics.CMD_POSITION, n)) > 0
+                   for n in self.world.defender_names)
+
     def _on_timer(self) -> None:
+        if not self._started:
+            # The world starts once every Defender is there, so that none misses its first samples.
+            if self._ready():
+                self._started = True
+                self._publish_state()
+            return
         if self.rate == 0 and time.perf_counter() - self._published_at < self._lockstep_timeout:
             return
         self._tick()
@@ -220,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import argparse
 
     from target_protection.core.validation import ParameterError
-    from target_protection.sim.scenario import load_scenario
+    from target_protection.sim.scenario import load_scenario, parse_overrides
 
     args = list(sys.argv[1:] if argv is None else argv)
     ros_args = args[args.index("--ros-args"):] if "--ros-args" in args else []
@@ -229,9 +241,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0: lock-step)")
     parser.add_argument("--stats", help="write per-Defender tick statistics (JSON) here at the end")
+    parser.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
     options = parser.parse_args(args[: len(args) - len(ros_args)])
     try:
-        scenario = load_scenario(options.scenario)
+        scenario = load_scenario(options.scenario, parse_overrides(options.param))
     except (ParameterError, FileNotFoundError) as error:
         print(f"emulator_node: error: {error}", file=sys.stderr)
         return 2
@@ -253,3 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -214,6 +214,20 @@ def _read(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
     parent = _read(resolve_scenario(base, relative_to=path.parent), (*chain, resolved))
     parent.pop("name", None)  # a derived file is named after itself unless it says otherwise
     return deep_merge(parent, data)
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, object]:
+    """``["defender.encirclement.k_phi=1.5", ...]`` → ``{"defender.encirclement.k_phi": 1.5}`` (YAML values)."""
+    overrides: dict[str, object] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ParameterError(item, "an override must be KEY=VALUE")
+        try:
+            overrides[key] = yaml.safe_load(text)
+        except yaml.YAMLError as error:
+            raise ParameterError(key, f"invalid value {text!r}: {error}") from None
+    return overrides
 
 
 def load_scenario(name_or_path: str, overrides: Mapping[str, object] | None = None) -> Scenario:
