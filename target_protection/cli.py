@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from target_protection.core.validation import ParameterError
+from target_protection.io.bag import BagError
 
 EXIT_USAGE = 2
 
@@ -40,9 +41,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from target_protection.sim.runner import run
 
     scenario = _load(args)
-    result = run(scenario, args.seed)
-    metrics = compute_metrics(result.log)
     out = Path(args.out)
+    if args.record:
+        from target_protection.io.bag import record_run
+
+        if (out / "bag").exists():
+            raise UsageError(f"{out / 'bag'} exists: choose a new --out")
+        result = record_run(out / "bag", scenario, args.seed)
+    else:
+        result = run(scenario, args.seed)
+    metrics = compute_metrics(result.log)
     _write_json(out / "metrics.json", metrics)
     if not args.no_figures:
         write_figures(result.log, out / "figures")
@@ -73,6 +81,34 @@ def cmd_bench(args: argparse.Namespace) -> int:
         Path(args.out).write_text(text + "\n")
     print(text)
     return 0
+
+
+def _report(log: Any, out: Path, no_figures: bool, extra: dict[str, Any] | None = None) -> int:
+    """metrics.json (+ figures) of a log, and the summary on stdout."""
+    from target_protection.analysis.figures import write_figures
+    from target_protection.analysis.metrics import compute_metrics
+    from target_protection.analysis.summary import format_run_summary
+
+    metrics = compute_metrics(log)
+    metrics.update(extra or {})
+    _write_json(out / "metrics.json", metrics)
+    if not no_figures:
+        write_figures(log, out / "figures")
+    print(format_run_summary(metrics))
+    print(f"wrote {out / 'metrics.json'}" + ("" if no_figures else f" and {out / 'figures'}/"))
+    return 0
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from target_protection.io.bag import read_log
+
+    return _report(read_log(Path(args.bag)), Path(args.out), args.no_figures)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from target_protection.io.bag import replay_offline
+
+    return _report(replay_offline(Path(args.bag)), Path(args.out), args.no_figures)
 
 
 def cmd_swarm(args: argparse.Namespace) -> int:
@@ -118,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--record", action="store_true", help="also record the run to DIR/bag (rosbag2, MCAP)")
     p.set_defaults(handler=cmd_simulate)
 
     p = sub.add_parser("campaign", help="Monte Carlo over seeds, in parallel: summary.json")
@@ -137,6 +174,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(handler=cmd_swarm)
 
+    p = sub.add_parser("metrics", help="metrics.json and figures from any bag with our topics")
+    p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(handler=cmd_metrics)
+
+    p = sub.add_parser("replay", help="feed a bag's odometry and sensing into fresh Defender brains; metrics")
+    p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--offline", action="store_true", required=True,
+                   help="straight into the core, no ROS (the only mode so far)")
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(handler=cmd_replay)
+
     p = sub.add_parser("bench", help="timings of the core and the headless simulator, as JSON")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="also write the JSON here")
@@ -149,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.handler(args))
-    except (ParameterError, UsageError, FileNotFoundError) as error:
+    except (ParameterError, UsageError, FileNotFoundError, BagError) as error:
         print(f"target-protection {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
 

@@ -70,7 +70,7 @@ def format_run_summary(metrics: Mapping[str, Any]) -> str:
     """A readable table of one run, our numbers beside the paper's and the project's targets."""
     lines = [
         f"scenario {metrics['scenario']}  seed {metrics['seed']}  outcome {metrics['outcome']}  "
-        f"sim {metrics['sim_time_s']:.1f} s  realtime x{(metrics['realtime_factor'] or 0):.0f}  "
+        f"sim {metrics['sim_time_s']:.1f} s  realtime x{_per_defender(metrics['realtime_factor'])}  "
         f"collisions {metrics['collisions']}",
         "events (s): " + ", ".join(
             f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in metrics["event_times_s"].items()

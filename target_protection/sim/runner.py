@@ -17,7 +17,7 @@ import numpy as np
 from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, truncate, world_to_odom
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.liekf import nees
-from target_protection.core.types import Phase
+from target_protection.core.types import Command, Phase
 from target_protection.sim.scenario import Scenario
 from target_protection.sim.world import World, WorldTruth
 
@@ -33,10 +33,11 @@ def run(
     seed: int,
     *,
     time_steps: bool = False,
-    on_tick: Callable[[World, dict[str, DefenderBrain]], None] | None = None,
+    on_tick: Callable[[World, dict[str, DefenderBrain], dict[str, Command]], None] | None = None,
 ) -> RunResult:
-    """Run ``scenario`` with ``seed`` to its outcome. ``on_tick`` sees the world and brains each tick
-    (recording a bag, say) after the brains have stepped and before the world advances."""
+    """Run ``scenario`` with ``seed`` to its outcome. ``on_tick`` sees the world, the brains and their
+    commands each tick (recording a bag, say) after the brains have stepped and before the world
+    advances."""
     world = World(scenario, seed)
     brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
     samples = math.ceil(scenario.duration_s / world.dt) + 2
@@ -49,7 +50,7 @@ def run(
     k = 0
     while world.outcome is None and k < samples:
         t = world.t
-        commands = {}
+        commands: dict[str, Command] = {}
         truth = world.truth
         for name in world.active_defenders():
             brain = brains[name]
@@ -68,7 +69,7 @@ def run(
                 consistency.append(_consistency_row(t, index[name], brain, truth))
         _record(log, k, truth, brains, index, t)
         if on_tick is not None:
-            on_tick(world, brains)
+            on_tick(world, brains, commands)
         world.step(commands)
         k += 1
     log = truncate(log, k)

@@ -1,0 +1,41 @@
+# Parameters of every Defender node (ros2 run target_protection defender_node --name d1 --ros-args
+# --params-file config/defender.yaml). The defaults of target_protection/core/params.py, where each
+# one is documented with its unit; test_ros.py checks that this file and those defaults agree.
+/**:
+  ros__parameters:
+    control_rate_hz: 100.0
+    target_ground:
+      initial_std: [0.05, 0.05, 3.141592653589793, 0.5, 0.2, 0.05]
+      process_std: [0.015, 0.015, 0.1, 0.9, 0.1, 0.0001]
+      measurement_std: 0.02
+      gate_probability: 0.999
+      lost_after_rejections: 5
+      max_lag_s: 0.5
+      future_tolerance_s: 0.001
+      zupt_enabled: true
+      zupt_enter_speed: 0.02
+      zupt_position_noise_scale: 0.1
+      zupt_yaw_rate_std: 0.33
+    target_aerial:
+      initial_std: [1.0, 1.0, 3.141592653589793, 0.5, 0.3, 0.2]
+      process_std: [0.1, 0.1, 0.5, 0.5, 0.3, 0.2]
+      measurement_std: 0.02
+      gate_probability: 0.999
+      lost_after_rejections: 5
+      max_lag_s: 0.5
+      future_tolerance_s: 0.001
+      zupt_enabled: false
+      zupt_enter_speed: 0.02
+      zupt_position_noise_scale: 0.1
+      zupt_yaw_rate_std: 0.33
+    phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.25, rate_time_constant: 0.5,
+      offset_drift_std: 0.03, measurement_std: 0.02, min_radius: 0.05, gap_guard: 0.05}
+    encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, omega_min: 0.0,
+      omega_max: 3.0, phase_servo_limit: 0.2, height_over_ground: 0.5, height_over_intruder: 0.0}
+    flocking: {spacing: 0.85, interaction_ratio: 1.2, sigma_epsilon: 0.1, bump_h: 0.2,
+      action_a: 5.0, action_b: 5.0, c1_alpha: 4.0, c2_alpha: 1.5, c1_gamma: 1.0, c2_gamma: 1.5,
+      max_speed: 1.0, arrival_factor: 1.5, association_gate: 0.2, velocity_gain: 0.4,
+      max_velocity_lead: 0.5, response_time: 0.14, rim_max_turn: 0.7853981633974483}
+    neutralization: {shrink_rate: 0.25, r_stop: 0.02}
+    mission: {r_detec: 3.5, r_safe: 1.0, detect_scans: 3, detect_window_s: 0.5, zone_hysteresis: 0.3,
+      intruder_lost_timeout_s: 2.0, takeoff_tolerance: 0.05}

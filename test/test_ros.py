@@ -1,0 +1,144 @@
+"""ROS 2 nodes on a live graph: a private rclpy Context, a unique domain id, localhost discovery."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+from target_protection.analysis.metrics import compute_metrics  # noqa: E402
+from target_protection.analysis.runlog import world_to_odom  # noqa: E402
+from target_protection.io.bag import read_log  # noqa: E402
+from target_protection.ros.defender_node import DefenderNode  # noqa: E402
+from target_protection.ros.emulator_node import EmulatorNode, spin_until_finished  # noqa: E402
+from target_protection.sim.scenario import load_scenario, parse_overrides  # noqa: E402
+
+# A quick attack: Target 2 starts 4.2 m out at t = 6 s (the yellow zone is 3.5 m).
+SHORT = {"duration_s": 40.0, "intruder.attack_start_s": 6.0, "intruder.start_distance_m": 4.2}
+SEED = 1003
+ALLOWED_OUTSIDE = {"/clock", "/parameter_events"}
+
+
+def _domain() -> int:
+    return 1 + (os.getpid() * 7 + int(time.time())) % 100
+
+
+@pytest.fixture
+def context() -> Iterator[Context]:
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=_domain())
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def _graph(context: Context) -> tuple[EmulatorNode, list[DefenderNode], SingleThreadedExecutor]:
+    scenario = load_scenario("paper", SHORT)
+    emulator = EmulatorNode(scenario, SEED, rate=0, context=context)
+    defenders = [DefenderNode(name, context=context, parameter_overrides=[Parameter("use_sim_time", value=True)])
+                 for name in emulator.world.defender_names]
+    executor = SingleThreadedExecutor(context=context)
+    for node in (emulator, *defenders):
+        executor.add_node(node)
+    return emulator, defenders, executor
+
+
+def test_in_process_swarm_neutralizes_with_accurate_estimates(context: Context) -> None:
+    emulator, defenders, executor = _graph(context)
+    try:
+        spin_until_finished(emulator, executor, wall_timeout_s=240)
+        assert emulator.world.outcome == "neutralized"
+        for node in defenders:
+            phases = [tr.to_phase.value for tr in node.brain.mission.transitions]
+            assert phases[:4] == ["PHASE1", "TRANSITION", "PHASE2", "NEUTRALIZATION"] or "NEUTRALIZATION" in phases
+        stats = emulator.stats.summary()
+        assert all(s["on_time_fraction"] > 0.99 for s in stats.values())
+        # Target 1 estimate in each Defender's own frame against the truth there, at the end of Phase 1.
+        truth = emulator.world.truth
+        for i, node in enumerate(defenders):
+            expected = world_to_odom(truth.odom_from_world[i], truth.ground_position)
+            assert np.linalg.norm(node.brain.ground.estimate().position - expected) < 0.1
+    finally:
+        executor.shutdown()
+
+
+def test_defenders_subscribe_only_inside_their_namespace(context: Context) -> None:
+    emulator, defenders, executor = _graph(context)
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and emulator.world.t < 0.5:
+            executor.spin_once(timeout_sec=0.05)
+        for node in defenders:
+            subscriptions = node.get_subscriber_names_and_types_by_node("defender", f"/{node.defender}")
+            names = {name for name, _ in subscriptions}
+            assert f"/{node.defender}/odom" in names and f"/{node.defender}/sensing/friendlies" in names
+            outside = {n for n in names if not n.startswith(f"/{node.defender}/")} - ALLOWED_OUTSIDE
+            assert not outside, f"{node.defender} subscribes outside its namespace: {outside}"
+    finally:
+        executor.shutdown()
+
+
+def test_parameters_are_validated_on_change(context: Context) -> None:
+    node = DefenderNode("d1", context=context)
+    bad = node.set_parameters([Parameter("encirclement.k_phi", value=-2.0)])[0]
+    assert not bad.successful and "encirclement.k_phi" in bad.reason
+    assert node.get_parameter("encirclement.k_phi").value == pytest.approx(2.1)
+    good = node.set_parameters([Parameter("encirclement.k_phi", value=1.5)])[0]
+    assert good.successful and node.brain.params.encirclement.k_phi == pytest.approx(1.5)
+    assert not node.set_parameters([Parameter("mission.r_detec", value=9.0)])[0].successful
+    node.destroy_node()
+
+
+def test_swarm_runs_one_process_per_defender_and_leaves_none(tmp_path: Path) -> None:
+    from target_protection.ros.swarm import run_swarm
+
+    overrides = ["duration_s=8", "intruder.attack_start_s=6"]
+    scenario = load_scenario("paper", parse_overrides(overrides))
+    record = run_swarm("paper", overrides, scenario, 7, tmp_path, rate=0, wall_timeout_s=120)
+    pids = record["pids"]
+    assert len(set(pids.values())) == len(pids) == 4 and os.getpid() not in pids.values()
+    for pid in pids.values():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert record["outcome"] == "timeout"
+    log = read_log(tmp_path / "bag")
+    metrics = compute_metrics(log)
+    assert metrics["phases"]["phase1"]["duration_s"] > 5.0
+    assert all(v is not None and v < 0.06 for v in metrics["phases"]["phase1"]["target_rmse_m"].values())
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_params_file_matches_the_defaults(context: Context) -> None:
+    import subprocess
+    import sys
+
+    import yaml
+
+    from target_protection.core.params import DefenderParams
+
+    document = yaml.safe_load((REPO / "config" / "defender.yaml").read_text())["/**"]["ros__parameters"]
+    from target_protection.core.validation import from_mapping
+
+    assert from_mapping(DefenderParams, document) == DefenderParams()
+    # A bad value in a params file: a clear message and exit status 2 at startup.
+    bad = dict(document, encirclement={**document["encirclement"], "k_omega": 0.5})
+    path = Path(os.environ.get("TMPDIR", "/tmp")) / f"bad-defender-{os.getpid()}.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": bad}}))
+    result = subprocess.run([sys.executable, "-m", "target_protection.ros.defender_node", "--name", "d1",
+                             "--ros-args", "--params-file", str(path)], capture_output=True, text=True, timeout=60,
+                            env={**os.environ, "ROS_DOMAIN_ID": str(_domain())})
+    path.unlink()
+    assert result.returncode == 2
+    assert "encirclement.k_omega" in result.stderr
