@@ -28,6 +28,8 @@ setup(
     entry_points={
         "console_scripts": [
             "target-protection = target_protection.cli:main",
+            "defender_node = target_protection.ros.defender_node:main",
+            "emulator_node = target_protection.ros.emulator_node:main",
         ],
     },
 )
