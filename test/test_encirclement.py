@@ -134,16 +134,19 @@ def test_kappa_normalizes_the_gain_and_radius_overrides() -> None:
         encircle(own, target, v_t, None, PAPER, 0.0, height=0.5)
 
 
-def track_moving_target(feed_forward: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def track_moving_target(feed_forward: bool, reference: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Kinematic loop: a point Defender with a first-order position loop (τ = 0.2 s) plus, if asked,
-    the feed-forward velocity, around a target at constant 0.32 m/s. Returns the Defender's true
-    distances to the target, the commanded radii and the (unwrapped) phases."""
+    the feed-forward velocity, around a target at constant 0.32 m/s; with ``reference`` each
+    command's reference phase is passed back. Returns the Defender's true distances to the target,
+    the commanded radii and the (unwrapped) phases."""
     v_t = np.array([0.3, 0.1])
     target = np.array([0.0, 0.0, 0.0])
     own = np.array([0.0, 0.5, 0.5])
     distances, radii, phases = [], [], []
+    reference_phase = None
     for _ in range(2000):
-        cmd = encircle(own, target, v_t, None, PAPER, DT, height=0.5)
+        cmd = encircle(own, target, v_t, None, PAPER, DT, height=0.5, reference_phase=reference_phase)
+        reference_phase = cmd.reference_phase if reference else None
         velocity = (cmd.position - own) / 0.2 + (cmd.velocity if feed_forward else 0.0)
         own = own + velocity * DT
         target = target + np.array([*v_t, 0.0]) * DT
@@ -161,12 +164,76 @@ def test_feed_forward_tracks_a_constant_velocity_target() -> None:
     assert error.max() < 0.01
     # The waypoint leads by one tick, so the loop's P-term adds ω Δt/τ to the feed-forward rate.
     assert (phases[-1] - phases[300]) / (1700 * DT) == pytest.approx(omega_d * (1 + DT / 0.2), rel=0.01)
+    # Advancing a phase reference instead, the Defender turns at the commanded rate itself.
+    distances, radii, phases = track_moving_target(feed_forward=True, reference=True)
+    assert np.abs(distances - radii)[300:].max() < 0.01
+    assert (phases[-1] - phases[300]) / (1700 * DT) == pytest.approx(omega_d, rel=1e-3)
     # Without it the position loop alone must carry target and tangential speed: it lags by
     # about τ·|v_t + ω r u⊥| (≈ 0.1 m here), pulled inside and outside the circle in turn.
     distances, radii, _ = track_moving_target(feed_forward=False)
     lag = np.abs(distances - radii)[300:]
     print(f"radius error without feed-forward: max {lag.max() * 1000:.1f} mm")
     assert lag.max() > 5 * error.max() and lag.max() > 0.03
+
+
+def test_reference_phase_is_advanced_and_clipped() -> None:
+    params = replace(PAPER, omega_min=0.5, phase_servo_limit=0.2)
+    target, still = np.zeros(3), np.zeros(2)
+
+    def placed(phi: float, reference: float | None, p: EncirclementParams = params) -> tuple[float, float]:
+        own = np.array([0.5 * math.cos(phi), 0.5 * math.sin(phi), 0.5])
+        cmd = encircle(own, target, still, None, p, DT, height=0.5, reference_phase=reference)
+        return math.atan2(cmd.position[1], cmd.position[0]), cmd.reference_phase
+
+    step = 0.5 * DT
+    assert placed(0.3, None) == pytest.approx((0.3 + step, 0.3 + step))  # measured phase
+    assert placed(0.3, 0.4) == pytest.approx((0.4 + step, 0.4 + step))  # within the limit: the reference
+    assert placed(0.3, 1.5)[0] == pytest.approx(0.5 + step)  # clipped at +0.2
+    assert placed(0.3, -2.0)[0] == pytest.approx(0.1 + step)  # clipped at −0.2
+    # Across ±π: a reference 0.1 rad ahead of a phase just below π is 0.1 ahead, not 2π − 0.1 behind.
+    phi = math.pi - 0.05
+    position, reference = placed(phi, -math.pi + 0.05)
+    assert wrapped(position - (phi + 0.1 + step)) == pytest.approx(0.0, abs=1e-9)
+    assert -math.pi <= reference < math.pi and wrapped(reference - position) == pytest.approx(0.0, abs=1e-12)
+    # A zero limit is the measured-phase placement.
+    assert placed(0.3, 0.4, replace(params, phase_servo_limit=0.0))[0] == pytest.approx(0.3 + step)
+    with pytest.raises(ValueError):
+        placed(0.3, math.nan)
+
+
+def track_accelerating_target(reference: bool) -> np.ndarray:
+    """A second-order point vehicle (the simulator's loop: a = 16 (p_des − p) + 7.2 (v_ff − v)) on
+    the right of a target at rest that starts at 0.5 s and reaches 0.3 m/s along +x in 0.3 s, so
+    that ω_d and the target's speed rise together; there the Defender's tangent is +x, and lagging
+    either puts it behind. Returns the slip: its true phase about the target minus the integral of
+    its commands (rad)."""
+    target, v_t = np.zeros(3), np.zeros(2)
+    own, velocity = np.array([0.0, -0.5, 0.5]), np.zeros(3)
+    integrated = -math.pi / 2
+    reference_phase = None
+    slip = []
+    for step in range(400):
+        v_t = np.array([min(0.3, max(0.0, (step * DT - 0.5) / 0.3 * 0.3)), 0.0])
+        cmd = encircle(own, target, v_t, None, PAPER, DT, height=0.5, reference_phase=reference_phase)
+        if reference:
+            reference_phase = cmd.reference_phase
+        velocity = velocity + (16.0 * (cmd.position - own) + 7.2 * (cmd.velocity - velocity)) * DT
+        own = own + velocity * DT
+        target = target + np.array([*v_t, 0.0]) * DT
+        integrated += cmd.omega * DT
+        slip.append(wrapped(math.atan2(own[1] - target[1], own[0] - target[0]) - integrated))
+    return np.array(slip)
+
+
+def test_phase_reference_servoes_out_the_lag_behind_an_accelerating_target() -> None:
+    """Placed at the measured phase, the Defender keeps the phase it lost while lagging the target's
+    start and its own tangential speed-up (each ≈ Δv/(7.2 r) ≈ 0.08 rad here); with the phase
+    reference it returns to its commanded phase."""
+    measured, servoed = track_accelerating_target(False), track_accelerating_target(True)
+    print(f"phase slip after the start: measured placement {measured[-1]:.4f} rad, reference {servoed[-1]:.4f} rad")
+    assert measured[-1] < -0.1  # fell back and stayed there
+    assert abs(servoed[-1]) < 0.05 * abs(measured[-1])
+    assert np.abs(servoed).max() < np.abs(measured).max()
 
 
 # --- stability of the phase law (SPEC §5.1) ----------------------------------------------------------

@@ -6,10 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from target_protection.core.encirclement import phase_law
 from target_protection.core.params import PhaseFilterParams
-from target_protection.core.phase_gaps import GapMeasurement, PhaseGapFilter, measure_gaps
+from target_protection.core.phase_gaps import GapMeasurement, PhaseGapFilter, measure_gaps, own_angular_rate
+from target_protection.core.types import Odometry, TargetEstimate
 
 TWO_PI = 2.0 * math.pi
 SIGMA = 0.02
@@ -183,6 +185,38 @@ def test_invalid_or_degenerate_scans_give_none() -> None:
     assert measure_gaps(target_rel, on_ray, SIGMA, MIN_R) is None
 
 
+def test_own_angular_rate_is_the_phase_derivative() -> None:
+    """ω from positions and velocities against a central difference of the measured phase, for a
+    Defender and a target both moving (and the target held: its velocity then counts as zero)."""
+    rng = np.random.default_rng(8)
+    h = 1e-6
+    for _ in range(50):
+        p0, v, a = rng.uniform(-2, 2, 3), rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)
+        c0, heading, speed = rng.uniform(-2, 2, 3), rng.uniform(-math.pi, math.pi), rng.uniform(0, 0.4)
+        vc = speed * np.array([math.cos(heading), math.sin(heading), 0.0])
+        for stopped in (False, True):
+            moving = 0.0 if stopped else 1.0
+
+            def phase(t: float, p0: np.ndarray = p0, v: np.ndarray = v, a: np.ndarray = a,
+                      c0: np.ndarray = c0, vc: np.ndarray = vc, moving: float = moving) -> float:
+                rel = p0 + v * t + 0.5 * a * t * t - (c0 + moving * vc * t)
+                return math.atan2(rel[1], rel[0])
+
+            expected = wrapped(phase(h) - phase(-h)) / (2 * h)
+            own = Odometry(0.0, p0, np.eye(3), v)
+            centre = TargetEstimate(0.0, c0, heading, 0.3, speed, np.eye(6), stopped=stopped)
+            if np.hypot(*(p0 - c0)[:2]) > 0.1:
+                assert own_angular_rate(own, centre, 9.0, 0.05) == pytest.approx(expected, rel=1e-6, abs=1e-8)
+    own = Odometry(0.0, np.array([1.0, 0.0, 0.5]), np.eye(3), np.array([0.0, 0.5, 0.0]))
+    centre = TargetEstimate(0.0, np.zeros(3), 0.0, 0.0, 0.0, np.eye(6))
+    assert own_angular_rate(own, centre, 9.0, 0.05) == pytest.approx(0.5)
+    assert own_angular_rate(own, None, 9.0, 0.05) == 9.0  # no target estimate: the fallback
+    near = TargetEstimate(0.0, np.array([0.97, 0.02, 0.0]), 0.0, 0.0, 0.0, np.eye(6))
+    assert own_angular_rate(own, near, 9.0, 0.05) == 9.0  # at the target: no phase
+    bad = Odometry(0.0, np.array([1.0, 0.0, 0.5]), np.eye(3), np.array([math.nan, 0.5, 0.0]))
+    assert own_angular_rate(bad, centre, 9.0, 0.05) == 9.0
+
+
 # --- PhaseGapFilter ------------------------------------------------------------------------------
 
 def measurement(d_ahead: float, d_behind: float | None = None, n: int = 2,
@@ -209,43 +243,119 @@ def test_initialization_reset_and_guard() -> None:
     assert f.counters["initialized"] == 2
 
 
-def test_predict_uses_rates_and_process_noise() -> None:
-    params = PhaseFilterParams(process_std=0.1)
+def model_matrices(params: PhaseFilterParams, T: float, one: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Reference Φ(T) and Q_d(T) of the continuous model by Van Loan's method (scipy expm).
+
+    State [d_ahead, d_behind, β_k, β_j, c]: ḋ_ahead = β_k + c (+ inputs), ḋ_behind = −β_j − c,
+    β̇ = −β/τ + w_β with density 2σ²/τ, ċ = w_c with density offset_drift_std², and white gap noise
+    q per gap with correlation −½. With one neighbour the model is 3-D in [d_ahead, β_k, c].
+    """
+    tau, sigma2, q = params.rate_time_constant, params.rate_std**2, params.process_std**2
+    rate_density, offset_density = 2.0 * sigma2 / tau, params.offset_drift_std**2
+    if one:
+        F = np.array([[0.0, 1.0, 1.0], [0.0, -1.0 / tau, 0.0], [0.0, 0.0, 0.0]])
+        Qc = np.diag([q, rate_density, offset_density])
+    else:
+        F = np.zeros((5, 5))
+        F[0, 2] = F[0, 4] = 1.0
+        F[1, 3] = F[1, 4] = -1.0
+        F[2, 2] = F[3, 3] = -1.0 / tau
+        Qc = np.diag([0.0, 0.0, rate_density, rate_density, offset_density])
+        Qc[:2, :2] = q * np.array([[1.0, -0.5], [-0.5, 1.0]])
+    m = len(F)
+    block = np.zeros((2 * m, 2 * m))
+    block[:m, :m], block[:m, m:], block[m:, m:] = -F, Qc, F.T
+    van_loan = expm(block * T)
+    Phi = van_loan[m:, m:].T
+    return Phi, Phi @ van_loan[:m, m:]
+
+
+# (d_ahead, β_k, c) → the full state with one neighbour: d_behind = −d_ahead (+ 2π), β_j = β_k.
+ONE_NEIGHBOUR = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def exercised(params: PhaseFilterParams, n: int, seed: int) -> PhaseGapFilter:
+    """A filter with a generic (fully correlated) covariance: a few random predicts and updates."""
+    rng = np.random.default_rng(seed)
+    f = PhaseGapFilter(params)
+    for step in range(6):
+        d_ahead = 2.0 + rng.normal(0.0, 0.05)
+        f.update(measurement(d_ahead, None if n == 1 else 2.1 + rng.normal(0.0, 0.05), n=n,
+                             var=0.004 + 0.002 * step, cov=-0.0015))
+        for _ in range(7):
+            f.predict(0.013, rng.normal(0.5, 0.2), 0.5)
+    return f
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("elapsed", [0.01, 0.1, 1.7])
+def test_covariance_propagation_is_van_loan(n: int, elapsed: float) -> None:
+    """The lazy closed-form P ← Φ P Φᵀ + Q_d against scipy's matrix exponential, ticks of any size."""
+    params = PhaseFilterParams(process_std=0.1, rate_std=0.3, rate_time_constant=0.7, offset_drift_std=0.2)
+    f = exercised(params, n, seed=n)
+    P0 = f.state_covariance()
+    assert abs(P0[0, 2]) > 1e-5 and abs(P0[0, 4]) > 1e-5 and np.all(np.linalg.eigvalsh(P0) > -1e-15)
+    ticks = 7
+    for _ in range(ticks):
+        f.predict(elapsed / ticks, 0.3, 0.5)
+    Phi, Q = model_matrices(params, elapsed, one=n == 1)
+    if n == 1:
+        reduced = P0[np.ix_([0, 2, 4], [0, 2, 4])]
+        dependent = ONE_NEIGHBOUR @ reduced @ ONE_NEIGHBOUR.T
+        assert np.abs(P0 - dependent).max() < 1e-15
+        expected = ONE_NEIGHBOUR @ (Phi @ reduced @ Phi.T + Q) @ ONE_NEIGHBOUR.T
+    else:
+        expected = Phi @ P0 @ Phi.T + Q
+    assert f.state_covariance() == pytest.approx(expected, rel=1e-9, abs=1e-14)
+
+
+def test_predict_moves_gaps_with_the_rates() -> None:
+    params = PhaseFilterParams(rate_time_constant=0.5)
     f = PhaseGapFilter(params)
     f.update(measurement(2.0, 2.2))
-    p0 = f.covariance
     for _ in range(100):
-        f.predict(0.01, own_rate=1.3, neighbour_rate=1.0)
+        f.predict(0.01, own_rate=1.3, nominal_rate=1.0)
     assert f.gaps == pytest.approx((2.0 - 0.3, 2.2 + 0.3))
-    q = 0.1**2 * 1.0
-    assert f.covariance == pytest.approx((p0[0] + q, p0[1] - q / 2, p0[2] + q))
+    assert f.rates == (0.0, 0.0)
+    # Rate states, as an update would leave them: the gaps integrate β e^{−t/τ} + c.
+    f._rk, f._rj, f._c = 0.2, -0.1, 0.05
+    before = f.gaps
+    for _ in range(50):
+        f.predict(0.01, own_rate=1.0, nominal_rate=1.0)
+    integral = 0.5 * (1.0 - math.exp(-1.0))
+    assert f.gaps == pytest.approx((before[0] + 0.2 * integral + 0.025, before[1] + 0.1 * integral - 0.025), abs=1e-12)
+    assert f.rates == pytest.approx((0.2 * math.exp(-1.0) + 0.05, -0.1 * math.exp(-1.0) + 0.05), abs=1e-12)
     one = PhaseGapFilter(params)
     one.update(measurement(1.0, n=1))
     for _ in range(100):
-        one.predict(0.01, own_rate=0.5, neighbour_rate=1.0)
+        one.predict(0.01, own_rate=0.5, nominal_rate=1.0)
     assert one.gaps == pytest.approx((1.5, TWO_PI - 1.5))
-    var_a, cov, var_b = one.covariance
-    assert cov == pytest.approx(-var_a) and var_b == pytest.approx(var_a)
+    P = one.state_covariance()
+    assert P[1] == pytest.approx(-P[0]) and P[3] == pytest.approx(P[2])  # d_b = −d_a, β_j = β_k
     with pytest.raises(ValueError):
         f.predict(-0.01, 0.0, 0.0)
     with pytest.raises(ValueError):
         f.predict(0.01, math.nan, 0.0)
 
 
-def test_update_is_the_kalman_update() -> None:
-    """One 2-D update against the matrix form K = P S⁻¹, x⁺ = x + K y, P⁺ = (I − K) P."""
-    f = PhaseGapFilter(PhaseFilterParams(initial_std=0.1))
-    f.update(measurement(2.0, 2.1))
-    for _ in range(10):
-        f.predict(0.01, 0.9, 1.0)
-    x = np.array(f.gaps)
-    P = as_matrix(f.covariance)
-    m = measurement(2.05, 2.0, var=0.005, cov=-0.002)
-    R = as_matrix(m.covariance)
-    K = P @ np.linalg.inv(P + R)
+@pytest.mark.parametrize("n", [1, 2])
+def test_update_is_the_kalman_update(n: int) -> None:
+    """One update against the matrix form K = P Hᵀ S⁻¹, x⁺ = x + K y, P⁺ = (I − K H) P, H = [I, 0]."""
+    f = exercised(PhaseFilterParams(), n, seed=10 + n)
+    x = np.array(f.state())
+    P = f.state_covariance()
+    m = measurement(2.05, 2.0, n=n, var=0.005, cov=-0.002) if n == 2 else measurement(2.05, n=1, var=0.005)
+    if n == 2:
+        H, R, y = np.eye(5)[:2], as_matrix(m.covariance), np.array(m.z) - x[:2]
+    else:
+        H, R, y = np.eye(5)[:1], np.array([[m.covariance[0]]]), np.array([m.z[0] - x[0]])
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
     assert f.update(m)
-    assert np.array(f.gaps) == pytest.approx(x + K @ (np.array(m.z) - x), abs=1e-12)
-    assert as_matrix(f.covariance) == pytest.approx((np.eye(2) - K) @ P, abs=1e-15)
+    expected = x + K @ y
+    if n == 1:
+        expected[1] = TWO_PI - expected[0]
+    assert np.array(f.state()) == pytest.approx(expected, abs=1e-12)
+    assert f.state_covariance() == pytest.approx((np.eye(5) - K @ H) @ P, abs=1e-15)
 
 
 def test_wraparound_across_zero() -> None:
@@ -267,7 +377,7 @@ def test_wraparound_across_zero() -> None:
             assert 0.0 < d_ahead < TWO_PI and d_ahead + d_behind == pytest.approx(TWO_PI, abs=1e-9)
             if step > 50:
                 errors.append(wrapped(f._da - truth))
-        f.predict(0.01, own_rate=1.5, neighbour_rate=1.0)  # we gain 0.5 rad/s: 0.6 rad → 0 at 1.2 s
+        f.predict(0.01, own_rate=1.5, nominal_rate=1.0)  # we gain 0.5 rad/s: 0.6 rad → 0 at 1.2 s
         ego_phase += 1.5 * 0.01
         other_phase += 1.0 * 0.01
     assert f.counters["reinit_gated"] == 0 and f.counters["gated"] <= 1
@@ -353,23 +463,30 @@ def test_outlier_is_gated_and_a_persistent_change_reinitializes() -> None:
 Series = np.ndarray
 
 
-def simulate_known_rates(process_std: float, seed: int, duration: float = 30.0, rate_noise: float = 0.0,
-                         rates: tuple[float, float, float] = (1.0, 1.01, 0.99),
-                         ) -> tuple[Series, Series, Series, Series]:
-    """Three Defenders on r = 0.5 m at known, slightly different rates; Defender 0's filter.
+def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
+             offsets: tuple[float, float, float] = (0.0, 0.01, -0.01), markov: bool = False) -> tuple[Series, ...]:
+    """Three Defenders on r = 0.5 m around a target; Defender 0's filter, fed its own true rate.
 
-    Scans at 10 Hz (σ = 0.02 m per axis), prediction at 100 Hz with the own rate and the
-    neighbours' nominal rate (1 rad/s). ``rate_noise`` (rad/√s) adds white noise to every actual rate.
-    Returns, at each scan, the filtered and raw d_ahead errors, the raw variance R_aa predicted
-    by measure_gaps, and the NEES of the gap estimate.
+    The ego, its leader and its follower turn at ω_d + offsets[0, 1, 2] (ω_d = 1 rad/s), the ego
+    feeding its true rate to its filter. With ``markov`` the truth follows the filter's own process
+    model instead: the ego turns at ω_d + c and its neighbours at ω_d + c + β, β Gauss–Markov
+    (rate_std, rate_time_constant, exact AR(1) steps), c a common random walk (offset_drift_std)
+    from N(0, rate_std²), and every Defender's phase takes white noise of density process_std²/2 (so
+    each gap gets process_std² with correlation −½). Scans at 10 Hz (σ = 0.02 m per axis), predictions at
+    100 Hz. Returns, at each scan after 2 s: filtered and raw d_ahead errors (rad), the raw variance
+    R_aa from measure_gaps, the gap NEES, and the errors of the leader's and follower's rate states.
     """
     rng = np.random.default_rng(seed)
-    nominal = 1.0
+    nominal, dt = 1.0, 0.01
     phases = TWO_PI * np.arange(3) / 3 + rng.normal(0, 0.1, 3)
     target = np.array([0.4, -0.3, 0.0])
-    f = PhaseGapFilter(PhaseFilterParams(process_std=process_std))
-    filtered, raw, raw_var, nees = [], [], [], []
-    dt = 0.01
+    deviation = np.array(offsets)
+    beta, offset = rng.normal(0.0, params.rate_std, 2), rng.normal(0.0, params.rate_std)
+    if markov:
+        deviation = np.array([offset, *(beta + offset)])
+    decay = math.exp(-dt / params.rate_time_constant)
+    f = PhaseGapFilter(params)
+    filtered, raw, raw_var, nees, rate_errors = [], [], [], [], []
     for step in range(int(duration / dt)):
         if step % 10 == 0:
             positions = on_circle(phases, 0.5, target)
@@ -385,47 +502,91 @@ def simulate_known_rates(process_std: float, seed: int, duration: float = 30.0, 
                 raw.append(wrapped(m.z[0] - true_gaps[0]))
                 raw_var.append(m.covariance[0])
                 nees.append(float(error @ np.linalg.solve(as_matrix(f.covariance), error)))
-        f.predict(dt, own_rate=rates[0], neighbour_rate=nominal)
-        phases = phases + np.array(rates) * dt + rate_noise * math.sqrt(dt) * rng.standard_normal(3)
-    return np.array(filtered), np.array(raw), np.array(raw_var), np.array(nees)
+                rate_errors.append(np.array(f.rates) - deviation[1:])  # β: neighbour rate − ω_d
+        f.predict(dt, own_rate=nominal + deviation[0], nominal_rate=nominal)
+        if markov:
+            # The rates step as exact AR(1); a phase integrates its rate over the tick (the noise the
+            # rate gathers within one tick moves the phase by ~σ τ (dt/τ)^1.5 ≈ 5e-4 rad²: neglected).
+            gain = params.rate_time_constant * (1.0 - decay)
+            phases[1:] += gain * beta
+            white = params.process_std * math.sqrt(dt / 2.0) * rng.standard_normal(3)
+            phases = phases + (nominal + offset) * dt + white
+            beta = decay * beta + params.rate_std * math.sqrt(1.0 - decay * decay) * rng.standard_normal(2)
+            offset += params.offset_drift_std * math.sqrt(dt) * rng.standard_normal()
+            deviation = np.array([offset, *(beta + offset)])
+        else:
+            phases = phases + (nominal + deviation) * dt
+    return (np.array(filtered), np.array(raw), np.array(raw_var), np.array(nees), np.array(rate_errors))
 
 
 def test_filtered_gaps_beat_raw_measurements() -> None:
-    filtered, raw, raw_var, _ = simulate_known_rates(PhaseFilterParams().process_std, seed=11)
+    filtered, raw, raw_var, _, _ = simulate(PhaseFilterParams(), seed=11)
     rmse_filtered = math.degrees(float(np.sqrt(np.mean(filtered**2))))
     rmse_raw = math.degrees(float(np.sqrt(np.mean(raw**2))))
     print(f"d_ahead RMSE: filtered {rmse_filtered:.2f} deg, raw {rmse_raw:.2f} deg")
-    # The raw error is what the geometry predicts (≈ σ√(3 − 2 cos d)/r, 4.6° at 120°): 290 scans.
+    # The raw error is what the geometry predicts (≈ σ√(3 − 2 cos d)/r, 4.6° at 120°): 280 scans.
     assert rmse_raw == pytest.approx(math.degrees(math.sqrt(float(raw_var.mean()))), rel=0.12)
-    assert rmse_filtered < 0.4 * rmse_raw
+    # The defaults are tuned for closed-loop formations, whose neighbour rates wander by ~0.25 rad/s:
+    # a quiet scene is filtered less than it could be.
+    assert rmse_filtered < 0.6 * rmse_raw
     assert rmse_filtered < 3.0
 
 
+def test_constant_rate_offsets_leave_no_bias() -> None:
+    """All three Defenders turn about 0.13–0.15 rad/s faster than nominal (the vehicles do not
+    realize the nominal rate), for good: the carried rates converge to the offsets and d_ahead is
+    unbiased, whereas the nominal-rate model (rate states pinned at 0 by vanishing rate_std and
+    offset_drift_std, the old process noise 0.05) predicts the leader drifting back at 0.13 rad/s and lags behind it."""
+    offsets = (0.13, 0.15, 0.12)  # ego, leader, follower: d_ahead grows 0.02 rad/s, d_behind 0.01
+    new_errors, old_errors = [], []
+    for seed in range(4):
+        filtered, _, _, _, rates = simulate(PhaseFilterParams(), seed=20 + seed, duration=40.0, offsets=offsets)
+        new_errors.append(filtered[100:])  # after 12 s
+        assert np.mean(rates[100:], axis=0) == pytest.approx([0.0, 0.0], abs=0.02)
+        old, _, _, _, _ = simulate(PhaseFilterParams(process_std=0.05, rate_std=1e-9, offset_drift_std=1e-9),
+                                   seed=20 + seed,
+                                   duration=40.0, offsets=offsets)
+        old_errors.append(old[100:])
+    new_bias = math.degrees(float(np.mean(np.concatenate(new_errors))))
+    old_bias = math.degrees(float(np.mean(np.concatenate(old_errors))))
+    print(f"d_ahead bias: carried rates {new_bias:.2f} deg, nominal-rate model {old_bias:.2f} deg")
+    # 4 × 280 scans, correlated over a few scans: the new bias's standard error is about 0.1°. The
+    # old one is a random-walk filter's lag behind a drift c: c·T(1 − K)/K ≈ 0.015·0.81/0.19 rad
+    # ≈ 3.7° for c = 0.15 rad/s (steady gain K ≈ 0.19 at q = 0.05², R = 0.0064 rad², T = 0.1 s).
+    assert abs(new_bias) < 0.4
+    assert old_bias < -2.5
+
+
 def test_gap_covariance_is_consistent() -> None:
-    """When the truth follows the filter's own process model (each Defender's rate error white
-    with density q/2, so each gap's is q with correlation −½), the NEES averages to 2."""
-    process_std = 0.05
-    nees = np.concatenate([simulate_known_rates(process_std, seed, duration=20.0, rate_noise=process_std / math.sqrt(2),
-                                                rates=(1.0, 1.0, 1.0))[3]
-                           for seed in range(12)])
+    """When the truth follows the filter's own process model (Gauss–Markov neighbour rates, a common
+    random-walk offset, white gap noise), the 2-dof NEES of the gaps averages to 2. The rates are
+    smaller than the defaults so that no neighbour overtakes another within a run."""
+    params = PhaseFilterParams(process_std=0.08, rate_std=0.1, offset_drift_std=0.02)
+    runs = [simulate(params, seed, duration=20.0, markov=True) for seed in range(12)]
+    nees = np.concatenate([run[3] for run in runs])
     print(f"gap NEES mean {nees.mean():.2f} (2 expected)")
-    # 2160 samples correlated over ~5 scans: the mean's σ is about 0.1 (60 seeds give 1.98).
+    # 2160 samples correlated over ~5 scans: the mean's σ is about 0.1.
     assert 1.7 < float(nees.mean()) < 2.3
     assert float(np.mean(nees > 13.8)) < 0.01  # χ²(2) 99.9 % gate
 
 
-def test_closed_loop_with_the_phase_law() -> None:
+def closed_loop(params: PhaseFilterParams, feed_commands: bool, seed: int = 5) -> tuple[float, float, list[float]]:
     """Three point Defenders from uneven phases (0°, 50°, 170°), each with its own filter driving
-    the phase law (k_φ = 2.1, ω_d = 0.6 rad/s); actual rates lag the commands (τ = 0.3 s), the
-    filters are fed the commands and the nominal rate only. Filtered d_ahead RMSE over the whole
-    run, the spreading transient included, ≤ 3°."""
-    rng = np.random.default_rng(5)
+    the phase law (k_φ = 2.1, ω_d = 0.6 rad/s); actual rates lag the commands (τ = 0.3 s) and
+    wander off them (Gauss–Markov, σ = 0.15 rad/s, 0.5 s: the vehicles' tracking of a manoeuvring
+    target, of the order seen in the paper scenario). Each
+    filter is fed its own actual rate (as odometry gives it) or, with ``feed_commands``, its command
+    (the earlier model), and the nominal rate. Returns the filtered and raw d_ahead RMSE (deg) over
+    the whole run, the spreading transient included, and the true gaps (deg) of the last 20 s."""
+    rng = np.random.default_rng(seed)
     n, omega_d, dt = 3, 0.6, 0.01
     phases = np.radians([0.0, 50.0, 170.0])
     rates = np.full(n, omega_d)
+    wander = np.zeros(n)
+    decay = math.exp(-dt / 0.5)
     target = np.zeros(3)
-    filters = [PhaseGapFilter(PhaseFilterParams()) for _ in range(n)]
-    filtered, raw = [], []
+    filters = [PhaseGapFilter(params) for _ in range(n)]
+    filtered, raw, late = [], [], []
     for step in range(4000):
         if step % 10 == 0:
             positions = on_circle(phases, 0.5, target)
@@ -438,14 +599,25 @@ def test_closed_loop_with_the_phase_law() -> None:
                 truth = reference_gaps(positions, target, ego)[0]
                 filtered.append(wrapped(filters[ego].gaps[0] - truth))
                 raw.append(wrapped(m.z[0] - truth))
-        commands = [phase_law(omega_d, f.gaps, 2.1, 3.0, 0.05) for f in filters]
-        for f, command in zip(filters, commands, strict=True):
-            f.predict(dt, command, omega_d)
-        rates += (np.array(commands) - rates) * (dt / 0.3)
-        phases = phases + rates * dt
-    rmse_filtered = math.degrees(float(np.sqrt(np.mean(np.square(filtered)))))
-    rmse_raw = math.degrees(float(np.sqrt(np.mean(np.square(raw)))))
-    print(f"closed loop d_ahead RMSE: filtered {rmse_filtered:.2f} deg, raw {rmse_raw:.2f} deg")
-    assert rmse_filtered < 3.0 and rmse_filtered < 0.5 * rmse_raw
-    final = [reference_gaps(on_circle(phases, 0.5, target), target, ego)[0] for ego in range(n)]
-    assert np.degrees(final) == pytest.approx([120.0] * 3, abs=3.0)
+                if step >= 2000:
+                    late.append(math.degrees(truth))
+        commands = np.array([phase_law(omega_d, f.gaps, 2.1, 3.0, 0.05) for f in filters])
+        rates += (commands - rates) * (dt / 0.3)
+        wander = decay * wander + 0.15 * math.sqrt(1.0 - decay * decay) * rng.standard_normal(n)
+        for f, own in zip(filters, commands if feed_commands else rates + wander, strict=True):
+            f.predict(dt, float(own), omega_d)
+        phases = phases + (rates + wander) * dt
+    return (math.degrees(float(np.sqrt(np.mean(np.square(filtered))))),
+            math.degrees(float(np.sqrt(np.mean(np.square(raw))))), late)
+
+
+def test_closed_loop_with_the_phase_law() -> None:
+    rmse, raw, late = closed_loop(PhaseFilterParams(), feed_commands=False)
+    old, _, _ = closed_loop(PhaseFilterParams(process_std=0.05, rate_std=1e-9, offset_drift_std=1e-9),
+                            feed_commands=True)
+    print(f"closed loop d_ahead RMSE: filtered {rmse:.2f} deg (commands, nominal rates: {old:.2f}), raw {raw:.2f} deg")
+    assert rmse < 3.0 and rmse < 0.65 * raw
+    assert rmse < 0.8 * old
+    # The wander keeps the formation breathing; the phase law holds it together.
+    assert float(np.sqrt(np.mean(np.square(np.array(late) - 120.0)))) < 12.0
+    assert min(late) > 60.0 and max(late) < 180.0

@@ -42,7 +42,7 @@ def returning_mask(log: RunLog) -> BoolArray:
     mask = np.zeros(log.phase.shape, dtype=bool)
     for i, name in enumerate(log.defenders):
         own = sorted((tr for tr in log.transitions if tr["defender"] == name), key=lambda tr: tr["t"])
-        for current, following in zip(own, [*own[1:], None], strict=True):
+        for current, following in zip(own, [*own[1:], None], strict=False):
             if current["to"] != Phase.TRANSITION.value or transition_kind(current["cause"]) != "return":
                 continue
             start = int(np.searchsorted(log.t, current["t"] - 1e-9))

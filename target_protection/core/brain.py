@@ -11,7 +11,8 @@ target of the current phase and feeds the phase manager. Per control tick (100 H
 filter to the tick time and computes the command of the current phase:
 
 ======================  ==================================================================
-TAKEOFF                 climb in place to ẑ_g(Target 1) + h
+TAKEOFF                 climb in place to ẑ_g(Target 1) + h; from 0.15 m up, already encircle
+                        Target 1 while climbing (Defenders start unspaced)
 PHASE1 / PHASE2         adaptive encirclement of Target 1 / Target 2 (SPEC §5.1)
 TRANSITION              Olfati-Saber flocking toward Target 2 (``return``: toward Target 1)
 NEUTRALIZATION          encirclement of Target 2 with a radius shrinking to r_stop (SPEC §5.3)
@@ -39,8 +40,9 @@ from target_protection.core.validation import ParameterError
 
 RUNTIME_SECTIONS = ("encirclement", "neutralization")  # parameter sections changeable while running
 _ODOMETRY_HISTORY_S = 1.0  # odometry kept to place delayed scans at their capture pose
-_ENCIRCLED = {Phase.PHASE1: "ground", Phase.PHASE2: "intruder", Phase.NEUTRALIZATION: "intruder",
-              Phase.DONE: "intruder"}
+_SPREAD_ABOVE_M = 0.15  # m above the start: from here TAKEOFF already spreads on the circle
+_ENCIRCLED = {Phase.TAKEOFF: "ground", Phase.PHASE1: "ground", Phase.PHASE2: "intruder",
+              Phase.NEUTRALIZATION: "intruder", Phase.DONE: "intruder"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +78,8 @@ class DefenderBrain:
         self._own_rate = 0.0
         self._nominal_rate = 0.0
         self._radius = math.nan
+        self._reference_phase: float | None = None  # integrated waypoint phase of the encirclement, rad
+        self._start_height: float | None = None  # m: own z at the first odometry sample (on the ground)
         self._collapse_radius: float | None = None
         self._last_command: Command | None = None
         self.last_ground_update: UpdateResult | None = None
@@ -94,6 +98,8 @@ class DefenderBrain:
         if self._odometry and odometry.stamp < self._odometry[-1].stamp:
             self.counters.add("odometry_out_of_order")
             return
+        if self._start_height is None:
+            self._start_height = float(odometry.position[2])
         self._odometry.append(odometry)
         while self._odometry[0].stamp < odometry.stamp - _ODOMETRY_HISTORY_S:
             self._odometry.popleft()
@@ -251,11 +257,17 @@ class DefenderBrain:
             return
         if _ENCIRCLED.get(transition.to_phase) != _ENCIRCLED.get(before):
             self.gap_filter.reset()  # gaps are measured around another centre now
+            self._reference_phase = None
             self._own_rate = self._nominal_rate = 0.0
         if transition.to_phase in (Phase.TRANSITION, Phase.PHASE1):
             self.flocking.reset()
         if transition.to_phase is Phase.NEUTRALIZATION:
-            self._collapse_radius = self._radius if math.isfinite(self._radius) else self.params.encirclement.r_min
+            # Collapse from the encirclement radius, or from nearer if the Defender is already inside it.
+            start = self._radius if math.isfinite(self._radius) else self.params.encirclement.r_min
+            if intruder is not None:
+                start = min(start, math.hypot(own_position[0] - intruder.position[0],
+                                              own_position[1] - intruder.position[1]))
+            self._collapse_radius = max(start, self.params.neutralization.r_stop)
 
     def _hover_height(self, ground: TargetEstimate | None) -> float | None:
         if ground is None:
@@ -268,10 +280,11 @@ class DefenderBrain:
         self._radius = math.nan
         if phase is Phase.TAKEOFF:
             hover = self._hover_height(ground)
-            if hover is None:
+            if hover is None or ground is None:
                 return None
-            waypoint = np.array([own.position[0], own.position[1], hover])
-            return Command(t, waypoint, np.zeros(3))
+            if self._start_height is not None and own.position[2] - self._start_height < _SPREAD_ABOVE_M:
+                # Clear the ground vertically first; above it, spread on the circle while climbing.
+                return Command(t, np.array([own.position[0], own.position[1], hover]), np.zeros(3))
         if phase is Phase.TRANSITION:
             returning = self.mission.returning
             goal = ground if returning else intruder
@@ -288,11 +301,12 @@ class DefenderBrain:
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
             flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)
             return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity)
-        centre = ground if phase is Phase.PHASE1 else intruder
+        around_ground = phase in (Phase.TAKEOFF, Phase.PHASE1)
+        centre = ground if around_ground else intruder
         if centre is None:
             return None
         enc = self.params.encirclement
-        height = enc.height_over_ground if phase is Phase.PHASE1 else enc.height_over_intruder
+        height = enc.height_over_ground if around_ground else enc.height_over_intruder
         radius = None
         if phase in (Phase.NEUTRALIZATION, Phase.DONE) and self._collapse_radius is not None:
             self._collapse_radius = max(
@@ -312,6 +326,17 @@ class DefenderBrain:
             radius=radius,
             n_defenders=self.gap_filter.n_neighbours + 1 if gaps is not None else None,
             gap_guard=self.params.phase_filter.gap_guard,
+            reference_phase=self._reference_phase,
         )
         self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
-        return Command(t, result.position, result.velocity)
+        self._reference_phase = result.reference_phase
+        velocity = result.velocity
+        if radius is not None and radius > self.params.neutralization.r_stop:
+            # Feed the collapse rate forward along the measured radial: a position loop tracking the
+            # shrinking waypoint alone lags a ramp by 2ζ/ω_n · rate ≈ 0.11 m, which delays the capture.
+            dx, dy = own.position[0] - centre.position[0], own.position[1] - centre.position[1]
+            distance = math.hypot(dx, dy)
+            if distance > 1e-6:
+                inward = self.params.neutralization.shrink_rate / distance
+                velocity = velocity - np.array([inward * dx, inward * dy, 0.0])
+        return Command(t, result.position, velocity)

@@ -1,9 +1,24 @@
 """Adaptive encirclement of a moving target (SPEC §5.1, paper §III-A), closed-loop radius variant.
 
-Stateless: the brain calls :func:`encircle` once per control tick with its own position, the
-filtered target state and the filtered phase gaps, all in its own ``odom`` frame (m, m/s, rad,
-rad/s, s). Rotation about the target is counter-clockwise (ω > 0 ahead), matching the gaps of
-:mod:`target_protection.core.phase_gaps`.
+The brain calls :func:`encircle` once per control tick with its own position, the filtered target
+state and the filtered phase gaps, all in its own ``odom`` frame (m, m/s, rad, rad/s, s). Rotation
+about the target is counter-clockwise (ω > 0 ahead), matching the gaps of
+:mod:`target_protection.core.phase_gaps`. The only state is the phase reference, which the caller
+carries from one command (``reference_phase``) to the next call.
+
+Phase reference (decision, beyond SPEC §5.1's closed-loop placement). Placing each waypoint at the
+*measured* phase φ_i + ω_i Δt makes the tangential position unservoed: whatever the vehicle loses
+tangentially while it lags the target (a start after a stop, a turn, a jump of the target estimate)
+becomes a permanent phase shift, with opposite signs on the two sides of the target, which only
+the (slow, k_φ-limited) phase law undoes. The waypoint therefore advances an integrated reference
+φ_ref ← φ_ref + ω_i Δt, clipped to within ``phase_servo_limit`` of the measured phase (anti-windup:
+a saturated or blocked vehicle cannot run up a debt). With the limit at 0 this is the closed-loop
+placement again. Evidence (paper scenario, seeds 1000–1039, the reference passed back by the
+caller vs. not): Phase-1 formation error 13.0° → 12.2° (6.5° → 5.5° after the first 3 s, whose
+start-up spreading dominates the rest), Phase-2 11.4° → 9.1° (duration-weighted); the Phase-1
+gap-estimate RMSE rises 3.30° → 3.41° (the servo makes the neighbours' rates livelier). It also
+removes the extra ω Δt/τ of rate that the one-tick lead of the measured-phase placement adds
+through the position loop.
 
 Phase law (decision, SPEC §5.1):
 
@@ -41,6 +56,7 @@ class EncircleCommand(NamedTuple):
     position: (3,) waypoint, m. velocity: (3,) feed-forward, m/s (z = 0).
     omega: commanded angular rate ω_i about the target, rad/s. nominal_omega: ω_d, rad/s.
     radius: r_i, m. phase: measured own phase φ_i about the filtered target, rad.
+    reference_phase: phase of the waypoint, rad: pass it back as the next call's ``reference_phase``.
     """
 
     position: Vector
@@ -49,6 +65,7 @@ class EncircleCommand(NamedTuple):
     nominal_omega: float
     radius: float
     phase: float
+    reference_phase: float
 
 
 def stable_k_phi_bound(n: int, update_period: float) -> float:
@@ -85,7 +102,7 @@ def phase_law(omega_d: float, gaps: tuple[float, float] | None, k_phi: float, om
 def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: Vector,
              gaps: tuple[float, float] | None, params: EncirclementParams, dt: float, height: float,
              radius: float | None = None, n_defenders: int | None = None,
-             gap_guard: float = 0.05) -> EncircleCommand:
+             gap_guard: float = 0.05, reference_phase: float | None = None) -> EncircleCommand:
     """Next encirclement waypoint and feed-forward velocity (SPEC §5.1).
 
     own_position: (3,) m, own position in ``odom``. target_position: (3,) m, filtered target
@@ -93,14 +110,22 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
     (d_ahead, d_behind) rad or None. dt: control period, s. height: h, m above the target's z.
     radius: overrides r_i, m (neutralization collapse). n_defenders: swarm size n for
     k_φ = κ (2π/n)² when ``params.kappa`` > 0. gap_guard: rad, see :func:`phase_law`.
+    reference_phase: rad, the previous command's ``reference_phase`` (None: none yet, e.g. at phase
+    entry).
 
     * φ_i = atan2 of own minus target (horizontal).
+    * Base phase φ_b = φ_i + clip(wrap(reference_phase − φ_i), ±phase_servo_limit), or φ_i without
+      a reference: the waypoint advances an integrated phase reference, so a tangential tracking
+      error (the vehicle lagging the target's acceleration, say) is servoed out instead of being
+      accepted as a phase shift; the clip (anti-windup) keeps the placement within
+      ``phase_servo_limit`` of the measured phase, the closed-loop placement of SPEC §5.1.
     * ω_d = max(k_ω ‖v_t‖ / r, ω_min) with r the un-stretched radius (``radius`` or r_min): the
       stretch needs ω_i, which needs ω_d, and is at most k_r ‖v_t‖ Δt (0.054 m with the paper's gains).
     * ω_i from :func:`phase_law`.
     * r_i = r_min + max(0, k_r d_r cos α), d_r = ‖v_t‖ Δt, α between the next radial unit vector
-      u = [cos(φ_i + ω_i Δt), sin(φ_i + ω_i Δt)] and v_t, i.e. d_r cos α = Δt (u · v_t).
-    * p_des = p̂ + v_t Δt + r_i u, z_des = target z + h; velocity = v_t + ω_i r_i u⊥, z = 0.
+      u = [cos(φ_b + ω_i Δt), sin(φ_b + ω_i Δt)] and v_t, i.e. d_r cos α = Δt (u · v_t).
+    * p_des = p̂ + v_t Δt + r_i u, z_des = target z + h; velocity = v_t + ω_i r_i u⊥, z = 0;
+      reference_phase = φ_b + ω_i Δt, wrapped to [−π, π).
     """
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -119,7 +144,14 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         spacing = TWO_PI / n_defenders
         k_phi = params.kappa * spacing * spacing
     omega = phase_law(omega_d, gaps, k_phi, params.omega_max, gap_guard)
-    ux, uy = math.cos(phase + omega * dt), math.sin(phase + omega * dt)
+    base = phase
+    if reference_phase is not None:
+        if not math.isfinite(reference_phase):
+            raise ValueError(f"reference_phase must be finite, got {reference_phase!r}")
+        limit = params.phase_servo_limit
+        base += max(-limit, min(limit, (reference_phase - phase + math.pi) % TWO_PI - math.pi))
+    next_phase = base + omega * dt
+    ux, uy = math.cos(next_phase), math.sin(next_phase)
     if radius is None:
         radius = params.r_min + max(0.0, params.k_r * dt * (ux * vx + uy * vy))
     tangential = omega * radius
@@ -130,4 +162,5 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         nominal_omega=omega_d,
         radius=radius,
         phase=phase,
+        reference_phase=(next_phase + math.pi) % TWO_PI - math.pi,
     )

@@ -4,7 +4,9 @@ A Defender sees the target and its fellow Defenders as unlabelled relative point
 :func:`measure_gaps` derives the counter-clockwise phase gap to the nearest Defender ahead
 (``d_ahead``, to the leader) and behind (``d_behind``, to the follower), both around the target, with
 the full measurement covariance of the two gaps; :class:`PhaseGapFilter` is the Kalman filter on
-x = [d_ahead, d_behind] ∈ [0, 2π)² that smooths them between 10 Hz scans and predicts them at 100 Hz.
+x = [d_ahead, d_behind, β_k, β_j, c] (the gaps and the neighbours' rate deviations) that
+smooths them between 10 Hz scans and predicts them at 100 Hz; :func:`own_angular_rate` gives the
+Defender's own measured rate about the target that the prediction uses.
 
 Frames: every input vector is a relative position in the Defender's ``odom`` *orientation* (the
 brain passes ``R m``, the body-frame measurement rotated by its odometry attitude) and relative to
@@ -21,21 +23,39 @@ Decisions (beyond the paper):
   δd_behind = −g_j·δf_j + (g_j − g_i)·δt, δt the shared target-vector noise. Hence
   var = σ²(1/r_k² + |g_i − g_k|²) → σ²(3 − 2 cos d)/r² on a circle, and the two gaps correlate
   through δt (−0.375 at n = 3).
-* **One neighbour** (one friendly seen, or n = 2): d_behind ≡ 2π − d_ahead. The filter then runs
-  on d_ahead alone (1-D update with H = [1, 0]) and keeps d_behind and the covariance exactly
-  dependent: P = p [[1, −1], [−1, 1]]. Its process noise has that same form.
-* **Prediction** with the own commanded rate ω_i and the neighbours' nominal rate ω_d:
-  ḋ_ahead = ω_d − ω_i, ḋ_behind = ω_i − ω_d. Process noise per gap ``process_std² dt``; half of it
-  is modelled as the own-rate error, which both gaps share with opposite signs (correlation −½);
-  with one neighbour both gaps are one (correlation −1).
+* **Prediction with carried rates** (SPEC §4 allows "carry gap rates in the state"):
+  ḋ_ahead = ω_k − ω_i = ω_d + c + β_k − ω_i and ḋ_behind = ω_i − ω_j = ω_i − ω_d − c − β_j, with
+  ω_i the Defender's *measured* own rate about the target (odometry velocity against the target
+  filter's velocity, :func:`own_angular_rate`), ω_d the nominal rate, and the neighbours'
+  deviations from it split into β_k, β_j, first-order Gauss–Markov (stationary σ ``rate_std``,
+  correlation time ``rate_time_constant`` τ: the formation's own, mean-reverting wobble), and c, a
+  slow random walk common to both (``offset_drift_std``: the swarm turning at another rate than
+  the nominal one, which a Markov state alone would pull back to ω_d and so bias the gaps). Why: the
+  earlier model (own *commanded* rate, neighbours at exactly ω_d) is wrong whenever the vehicles do
+  not realize those rates (lag, a turning or accelerating target, the neighbours' own phase-law
+  corrections); with a small process noise that model error became a bias of up to ±10° for
+  minutes, with a large one the filter stopped filtering. White gap-rate noise ``process_std²`` per
+  gap (residual own-rate error, shared by both gaps with opposite signs: correlation −½) remains.
+  The mean is predicted every tick; the covariance lazily at the next update, in closed form over
+  the elapsed time (the model is linear time-invariant, so this equals tick-by-tick propagation).
+  Tuned by replaying recorded closed-loop runs (seeds 1000–1009; a random walk for β instead of
+  the Markov model was 0.2° worse in Phase 1, the tuning is flat within ±0.05° around the
+  defaults) and checked in closed loop: d_ahead RMSE over seeds 1000–1039, Phase 1 4.64° → 3.30°,
+  Phase 2 4.69° → 3.15°. What remains is mostly the formation's own wobble after the target starts
+  or turns (neighbour rates off nominal by ±0.5 rad/s for ~0.5 s); the measurement alone is 4.6°.
+* **One neighbour** (one friendly seen, or n = 2): d_behind ≡ 2π − d_ahead and β_j ≡ β_k (the
+  leader is the follower). The filter then runs on (d_ahead, β_k, c) alone (1-D updates with
+  H = [1, 0, 0, 0, 0]) and keeps the other entries and the covariance exactly dependent.
 * **Neighbour-set changes.** A change between "one" and "two or more" neighbours re-initializes
   (the state's structure changes). Otherwise each measurement is gated on its NIS (χ², 2 dof, or
   1 dof with one neighbour). A gated measurement re-initializes at once when the number of
   friendlies seen changed too (a Defender lost or added next to us), and after
   ``reinit_after_rejections`` consecutive rejections otherwise (a swap, or a transient the
-  nominal-rate prediction cannot follow); a lone gated measurement is rejected as an outlier. A
-  count change within the gate (a far friendly appearing) is an ordinary update.
-* **Initialization** at the measurement, each gap with variance ``initial_std²``.
+  prediction cannot follow); a lone gated measurement is rejected as an outlier. A count change
+  within the gate (a far friendly appearing) is an ordinary update.
+* **Initialization** at the measurement, each gap with variance ``initial_std²`` (wider than the
+  measurement's own: right after a start or a neighbour change the rates are unknown and the next
+  scans must be able to move the gaps), β and c at (0, ``rate_std²``).
 * The state wraps to [0, 2π); :attr:`PhaseGapFilter.gaps` clamps its output to
   [gap_guard, 2π − gap_guard] so that the phase law never divides by ~0.
 """
@@ -49,7 +69,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from target_protection.core.params import PhaseFilterParams
-from target_protection.core.types import Counters, Vector
+from target_protection.core.types import Counters, Odometry, TargetEstimate, Vector
 from target_protection.core.validation import require_int_at_least, require_range
 
 TWO_PI = 2.0 * math.pi
@@ -148,8 +168,31 @@ def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: fl
     return GapMeasurement((a_k, TWO_PI - a_j), (var_ahead, cov, var_behind), count)
 
 
+def own_angular_rate(own: Odometry, centre: TargetEstimate | None, fallback: float, min_radius: float) -> float:
+    """The Defender's measured angular rate about the target, rad/s (CCW positive).
+
+    ω = ((p − p̂) × (v − v̂))_z / |p − p̂|², horizontal components only: own position and velocity
+    from odometry, target position and velocity from its filter (v̂ = 0 when held), all in the own
+    ``odom`` frame. Returns ``fallback`` (the commanded rate) without a target estimate, within
+    ``min_radius`` (m) of it, or for non-finite input.
+    """
+    if centre is None:
+        return fallback
+    px, py, _ = own.position.tolist()
+    vx, vy, _ = own.velocity.tolist()
+    cx, cy, _ = centre.position.tolist()
+    if not centre.stopped:
+        vx -= centre.speed * math.cos(centre.heading)
+        vy -= centre.speed * math.sin(centre.heading)
+    rx, ry = px - cx, py - cy
+    r2 = rx * rx + ry * ry
+    rate = (rx * vy - ry * vx) / r2 if r2 >= min_radius * min_radius else math.nan
+    return rate if math.isfinite(rate) else fallback
+
+
 class PhaseGapFilter:
-    """Kalman filter on x = [d_ahead, d_behind] ∈ [0, 2π)², rad (SPEC §4; decisions in the module doc).
+    """Kalman filter on x = [d_ahead, d_behind, β_k, β_j, c] (rad, rad, rad/s, rad/s, rad/s); SPEC §4
+    and the module doc.
 
     Call :meth:`predict` once per control tick and :meth:`update` with each scan's
     :func:`measure_gaps` result. Before the first measurement (and after :meth:`reset`)
@@ -167,26 +210,36 @@ class PhaseGapFilter:
         require_int_at_least("reinit_after_rejections", reinit_after_rejections, 1)
         self._q = params.process_std**2
         self._p0 = params.initial_std**2
+        self._rate_var = params.rate_std**2
+        self._tau = params.rate_time_constant
+        self._q_offset = params.offset_drift_std**2
         self._guard = params.gap_guard
         self._gate_1 = math.inf if gate_probability >= 1.0 else float(chi2.ppf(gate_probability, 1))
         self._gate_2 = math.inf if gate_probability >= 1.0 else float(chi2.ppf(gate_probability, 2))
         self._reinit_after = reinit_after_rejections
+        # Mean transition of the last predict step (dt, e^{−dt/τ}, τ(1 − e^{−dt/τ})), reused while dt repeats.
+        self._step = (math.nan, 1.0, 0.0)
         self.counters = Counters()
-        self.initialized = False
-        self.n_neighbours = 0
-        self._da = self._db = math.pi
-        self._paa = self._pbb = self._p0
-        self._pab = 0.0
-        self._rejections = 0
+        self.reset()
 
     def reset(self) -> None:
         """Forget the gaps (e.g. when no friendly is seen any more or the target changes)."""
         self.initialized = False
         self.n_neighbours = 0
-        self._da = self._db = math.pi
-        self._paa = self._pbb = self._p0
-        self._pab = 0.0
         self._rejections = 0
+        self._set_prior(math.pi, math.pi, one=False)
+
+    def _set_prior(self, d_ahead: float, d_behind: float, *, one: bool) -> None:
+        """Gaps at a measurement with variance initial_std², rates at their prior (0, rate_std²
+        each); with one neighbour both gaps, and both β, are one."""
+        p0, rv = self._p0, self._rate_var
+        self._da, self._db = d_ahead, d_behind
+        self._rk = self._rj = self._c = 0.0
+        if one:
+            self._set_one([p0, 0.0, 0.0, rv, 0.0, rv])
+        else:
+            self._P = [p0, 0.0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, 0.0, rv, 0.0, 0.0, rv, 0.0, rv]
+        self._pending = 0.0
 
     @property
     def gaps(self) -> tuple[float, float]:
@@ -195,32 +248,118 @@ class PhaseGapFilter:
         return (min(max(self._da, low), high), min(max(self._db, low), high))
 
     @property
+    def rates(self) -> tuple[float, float]:
+        """The leader's and the follower's angular rate minus the nominal rate, rad/s: (β_k + c, β_j + c)."""
+        return (self._rk + self._c, self._rj + self._c)
+
+    @property
     def covariance(self) -> tuple[float, float, float]:
         """(var_ahead, cov, var_behind) of the gap estimate, rad²."""
-        return (self._paa, self._pab, self._pbb)
+        self._propagate()
+        P = self._P
+        return (P[0], P[1], P[5])
 
-    def predict(self, dt: float, own_rate: float, neighbour_rate: float) -> None:
-        """Advance by ``dt`` s with the own commanded angular rate ω_i and the neighbours' nominal
-        rate ω_d (rad/s, CCW about the target): ḋ_ahead = ω_d − ω_i = −ḋ_behind."""
-        if not (0.0 <= dt < math.inf and math.isfinite(own_rate) and math.isfinite(neighbour_rate)):
-            raise ValueError(f"predict needs finite dt >= 0 and rates, got {dt!r}, {own_rate!r}, {neighbour_rate!r}")
+    def state_covariance(self) -> Vector:
+        """Full 5×5 covariance of [d_ahead, d_behind, β_k, β_j, c] (rad², rad²/s, rad²/s²)."""
+        self._propagate()
+        aa, ab, ak, aj, ac, bb, bk, bj, bc, kk, kj, kc, jj, jc, cc = self._P
+        return np.array(((aa, ab, ak, aj, ac), (ab, bb, bk, bj, bc), (ak, bk, kk, kj, kc),
+                         (aj, bj, kj, jj, jc), (ac, bc, kc, jc, cc)))
+
+    def state(self) -> tuple[float, float, float, float, float]:
+        """The mean [d_ahead, d_behind, β_k, β_j, c] (rad, rad, rad/s, rad/s, rad/s), gaps unclamped."""
+        return (self._da, self._db, self._rk, self._rj, self._c)
+
+    def predict(self, dt: float, own_rate: float, nominal_rate: float) -> None:
+        """Advance the mean by ``dt`` s with the own measured angular rate ω_i and the nominal rate
+        ω_d (rad/s, CCW about the target): ḋ_ahead = ω_d + c + β_k − ω_i, ḋ_behind = ω_i − ω_d − c − β_j.
+
+        The covariance is propagated lazily (at the next update or read): the model is linear
+        time-invariant, so one closed-form step over the elapsed time equals the tick-by-tick one.
+        """
+        if not (0.0 <= dt < math.inf and math.isfinite(own_rate) and math.isfinite(nominal_rate)):
+            raise ValueError(f"predict needs finite dt >= 0 and rates, got {dt!r}, {own_rate!r}, {nominal_rate!r}")
         if not self.initialized:
             return
-        step = (neighbour_rate - own_rate) * dt
-        self._da = _wrap_2pi(self._da + step)
-        self._db = _wrap_2pi(self._db - step)
-        qdt = self._q * dt
-        self._paa += qdt
-        self._pbb += qdt
-        self._pab -= qdt if self.n_neighbours == 1 else 0.5 * qdt
+        step_dt, decay, gain = self._step
+        if dt != step_dt:
+            gain = -self._tau * math.expm1(-dt / self._tau)
+            decay = 1.0 - gain / self._tau
+            self._step = (dt, decay, gain)
+        drift = (nominal_rate + self._c - own_rate) * dt
+        self._da = _wrap_2pi(self._da + drift + gain * self._rk)
+        self._db = _wrap_2pi(self._db - drift - gain * self._rj)
+        self._rk *= decay
+        self._rj *= decay
+        self._pending += dt
+
+    def _propagate(self) -> None:
+        """Apply the pending covariance propagation over T s: P ← Φ P Φᵀ + Q_d, in closed form.
+
+        Φ: d_ahead += g β_k + T c, d_behind −= g β_j + T c, β *= h, with h = e^{−T/τ}, g = τ(1 − h).
+        Q_d = ∫₀ᵀ Φ(s) Q_c Φ(s)ᵀ ds. Q_c: white gap noise q per gap (correlation −½: the own share),
+        rate noise 2σ²/τ on each β, q_c on c. The β terms: Q_ββ = σ²(1 − h²), Q_dβ = ±σ²τ(1 − h)²,
+        Q_dd = 2σ²τ²(x − 2(1 − h) + (1 − h²)/2), x = T/τ; the c terms: Q_cc = q_c T,
+        Q_dc = ±q_c T²/2, Q_dd = q_c T³/3 (d_ahead and d_behind take c with opposite signs).
+        """
+        T = self._pending
+        if T == 0.0:
+            return
+        self._pending = 0.0
+        tau, sigma2, qc = self._tau, self._rate_var, self._q_offset
+        x = T / tau
+        one_h, one_h2 = -math.expm1(-x), -math.expm1(-2.0 * x)
+        h, g = 1.0 - one_h, tau * one_h
+        hh = h * h
+        q_rr = sigma2 * one_h2
+        q_dr = sigma2 * tau * one_h * one_h
+        q_cc = qc * T
+        q_dc = 0.5 * qc * T * T
+        q_cubic = qc * T * T * T / 3.0
+        q_dd = max(0.0, 2.0 * sigma2 * tau * tau * (x - 2.0 * one_h + 0.5 * one_h2)) + q_cubic
+        gT = g * T
+        if self.n_neighbours == 1:
+            aa, _, ak, _, ac, _, _, _, _, kk, _, kc, _, _, cc = self._P
+            self._set_one([
+                aa + g * (2.0 * ak + g * kk) + T * (2.0 * ac + T * cc) + 2.0 * gT * kc + q_dd + self._q * T,
+                h * (ak + g * kk + T * kc) + q_dr,
+                ac + g * kc + T * cc + q_dc,
+                hh * kk + q_rr,
+                h * kc,
+                cc + q_cc,
+            ])
+            return
+        aa, ab, ak, aj, ac, bb, bk, bj, bc, kk, kj, kc, jj, jc, cc = self._P
+        q_white = self._q * T
+        self._P = [
+            aa + g * (2.0 * ak + g * kk) + T * (2.0 * ac + T * cc) + 2.0 * gT * kc + q_dd + q_white,
+            ab + g * (bk - aj - g * kj) + T * (bc - ac - T * cc) - gT * (kc + jc) - q_cubic - 0.5 * q_white,
+            h * (ak + g * kk + T * kc) + q_dr,
+            h * (aj + g * kj + T * jc),
+            ac + g * kc + T * cc + q_dc,
+            bb - g * (2.0 * bj - g * jj) - T * (2.0 * bc - T * cc) + 2.0 * gT * jc + q_dd + q_white,
+            h * (bk - g * kj - T * kc),
+            h * (bj - g * jj - T * jc) - q_dr,
+            bc - g * jc - T * cc - q_dc,
+            hh * kk + q_rr,
+            hh * kj,
+            h * kc,
+            hh * jj + q_rr,
+            h * jc,
+            cc + q_cc,
+        ]
+
+    def _set_one(self, reduced: list[float]) -> None:
+        """One neighbour: d_behind = 2π − d_ahead and β_j = β_k, so P is fixed by the covariance of
+        (d_ahead, β_k, c): ``reduced`` = [aa, ak, ac, kk, kc, cc]."""
+        aa, ak, ac, kk, kc, cc = reduced
+        self._P = [aa, -aa, ak, ak, ac, aa, -ak, -ak, -ac, kk, kk, kc, kk, kc, cc]
 
     def _initialize(self, measurement: GapMeasurement, reason: str) -> None:
         self.counters.add(reason)
         self.initialized = True
         self.n_neighbours = measurement.n_neighbours
-        self._da, self._db = measurement.z
-        self._paa = self._pbb = self._p0
-        self._pab = -self._p0 if measurement.n_neighbours == 1 else 0.0
+        self._set_prior(*measurement.z, one=measurement.n_neighbours == 1)
         self._rejections = 0
 
     def update(self, measurement: GapMeasurement) -> bool:
@@ -237,14 +376,15 @@ class PhaseGapFilter:
         if (n == 1) != (self.n_neighbours == 1):
             self._initialize(measurement, "reinit_neighbour_mode")
             return True
+        self._propagate()
+        aa, ab, ak, aj, ac, bb, bk, bj, bc, kk, kj, kc, jj, jc, cc = self._P
         ya = _wrap_pi(za - self._da)
-        paa, pab, pbb = self._paa, self._pab, self._pbb
         if n == 1:
-            s = paa + raa
+            s = aa + raa
             gated = ya * ya > self._gate_1 * s
         else:
             yb = _wrap_pi(zb - self._db)
-            saa, sab, sbb = paa + raa, pab + rab, pbb + rbb
+            saa, sab, sbb = aa + raa, ab + rab, bb + rbb
             det = saa * sbb - sab * sab
             gated = not det > 0.0 or sbb * ya * ya - 2.0 * sab * ya * yb + saa * yb * yb > self._gate_2 * det
         if gated:
@@ -260,21 +400,33 @@ class PhaseGapFilter:
         self._rejections = 0
         self.n_neighbours = n
         if n == 1:
-            gain = paa / s
-            self._da = _wrap_2pi(self._da + gain * ya)
+            ka, kk1, kc1 = aa / s, ak / s, ac / s  # K = P Hᵀ / s on (d_ahead, β_k, c)
+            self._da = _wrap_2pi(self._da + ka * ya)
             self._db = _wrap_2pi(TWO_PI - self._da)
-            p = paa * raa / s
-            self._paa, self._pab, self._pbb = p, -p, p
+            self._rk = self._rj = self._rk + kk1 * ya
+            self._c += kc1 * ya
+            self._set_one([aa - ka * aa, ak - ka * ak, ac - ka * ac, kk - kk1 * ak, kc - kk1 * ac, cc - kc1 * ac])
             return True
         inv = 1.0 / det
-        k11 = (paa * sbb - pab * sab) * inv
-        k12 = (pab * saa - paa * sab) * inv
-        k21 = (pab * sbb - pbb * sab) * inv
-        k22 = (pbb * saa - pab * sab) * inv
-        self._da = _wrap_2pi(self._da + k11 * ya + k12 * yb)
-        self._db = _wrap_2pi(self._db + k21 * ya + k22 * yb)
-        # P⁺ = P − K P (= P − P S⁻¹ P), one off-diagonal kept so P stays exactly symmetric.
-        self._paa = paa - (k11 * paa + k12 * pab)
-        self._pab = pab - (k11 * pab + k12 * pbb)
-        self._pbb = pbb - (k21 * pab + k22 * pbb)
+        # K = P Hᵀ S⁻¹ (5×2), row by row from the columns (P_xa, P_xb) of P.
+        ka1, ka2 = (aa * sbb - ab * sab) * inv, (ab * saa - aa * sab) * inv
+        kb1, kb2 = (ab * sbb - bb * sab) * inv, (bb * saa - ab * sab) * inv
+        kk1, kk2 = (ak * sbb - bk * sab) * inv, (bk * saa - ak * sab) * inv
+        kj1, kj2 = (aj * sbb - bj * sab) * inv, (bj * saa - aj * sab) * inv
+        kc1, kc2 = (ac * sbb - bc * sab) * inv, (bc * saa - ac * sab) * inv
+        self._da = _wrap_2pi(self._da + ka1 * ya + ka2 * yb)
+        self._db = _wrap_2pi(self._db + kb1 * ya + kb2 * yb)
+        self._rk += kk1 * ya + kk2 * yb
+        self._rj += kj1 * ya + kj2 * yb
+        self._c += kc1 * ya + kc2 * yb
+        # P⁺ = P − K H P, the upper triangle from the old entries (P stays exactly symmetric).
+        self._P = [
+            aa - (ka1 * aa + ka2 * ab), ab - (ka1 * ab + ka2 * bb), ak - (ka1 * ak + ka2 * bk),
+            aj - (ka1 * aj + ka2 * bj), ac - (ka1 * ac + ka2 * bc),
+            bb - (kb1 * ab + kb2 * bb), bk - (kb1 * ak + kb2 * bk), bj - (kb1 * aj + kb2 * bj),
+            bc - (kb1 * ac + kb2 * bc),
+            kk - (kk1 * ak + kk2 * bk), kj - (kk1 * aj + kk2 * bj), kc - (kk1 * ac + kk2 * bc),
+            jj - (kj1 * aj + kj2 * bj), jc - (kj1 * ac + kj2 * bc),
+            cc - (kc1 * ac + kc2 * bc),
+        ]
         return True
