@@ -31,18 +31,21 @@ class TargetFilterParams:
     measurement_std: raw relative measurement noise per axis, m (body frame of the Defender).
     """
 
-    initial_std: tuple[float, ...] = (1.0, 1.0, math.pi, 0.5, 0.2, 0.05)
-    process_std: tuple[float, ...] = (0.01, 0.01, 0.05, 0.1, 0.1, 0.01)
+    # Tuned with NEES/NIS on seeds >= 1000 (test_liekf): ω's density covers the teleop yaw-rate steps
+    # (~1.7 rad²/s² every ~2.5 s ≈ 0.8 rad/s/√s as white noise); z_g is flat ground with a fixed marker.
+    initial_std: tuple[float, ...] = (0.05, 0.05, math.pi, 0.5, 0.2, 0.05)
+    process_std: tuple[float, ...] = (0.015, 0.015, 0.1, 0.9, 0.1, 1e-4)
     measurement_std: float = 0.02
     gate_probability: float = 0.999  # χ²(3) quantile for NIS gating; 1.0 disables gating
     lost_after_rejections: int = 5  # consecutive gated updates before re-initialization
     max_lag_s: float = 0.5  # oldest measurement (relative to the filter's time) still processed
     future_tolerance_s: float = 1e-3  # stamps further ahead than this are refused
     zupt_enabled: bool = True
-    zupt_enter_speed: float = 0.03  # m/s: v̂ below this (and the test below) → stopped
-    zupt_exit_speed: float = 0.06  # m/s: hysteresis
+    zupt_enter_speed: float = 0.02  # m/s: v̂ below this → stopped (leaving is a displacement test, liekf.py)
     zupt_position_noise_scale: float = 0.1  # position process noise factor while stopped
-    zupt_yaw_rate_std: float = 0.01  # rad/s: ω pseudo-measurement noise while stopped
+    # rad/s: ω re-anchored at 0 with this σ while stopped: the RMS in-place yaw rate of SPEC §7 stops
+    # (half of them turn at U(−0.8, 0.8)); a tighter pin makes heading overconfident (NEES ≫ 6).
+    zupt_yaw_rate_std: float = 0.33
 
     def validate(self) -> None:
         require_all_positive("initial_std", self.initial_std, 6)
@@ -54,9 +57,6 @@ class TargetFilterParams:
         require_non_negative("future_tolerance_s", self.future_tolerance_s)
         require_bool("zupt_enabled", self.zupt_enabled)
         require_non_negative("zupt_enter_speed", self.zupt_enter_speed)
-        require_non_negative("zupt_exit_speed", self.zupt_exit_speed)
-        if self.zupt_exit_speed < self.zupt_enter_speed:
-            raise ParameterError("zupt_exit_speed", "must be >= zupt_enter_speed (hysteresis)")
         require_range("zupt_position_noise_scale", self.zupt_position_noise_scale, 0.0, 1.0)
         require_positive("zupt_yaw_rate_std", self.zupt_yaw_rate_std)
 
@@ -72,10 +72,19 @@ def _aerial_filter() -> TargetFilterParams:
 
 @dataclass(frozen=True)
 class PhaseFilterParams:
-    """Phase-gap Kalman filter (SPEC §4). Angles in rad."""
+    """Phase-gap Kalman filter (SPEC §4). Angles in rad, rates in rad/s.
+
+    State [d_ahead, d_behind, β_k, β_j, c]: the gaps; the leader's and follower's rate deviations
+    from the nominal rate, β_k + c and β_j + c, with β first-order Gauss–Markov (``rate_std``,
+    ``rate_time_constant``) and c a common random walk (``offset_drift_std``). Defaults tuned on
+    closed-loop runs of seeds >= 1000 (see :mod:`target_protection.core.phase_gaps`).
+    """
 
     initial_std: float = 0.5  # rad, of each gap at the first measurement
-    process_std: float = 0.05  # rad/√s: unmodelled gap-rate change (random walk residual)
+    process_std: float = 0.15  # rad/√s: white gap-rate noise per gap (residual own-rate error)
+    rate_std: float = 0.25  # rad/s: stationary σ of a neighbour's rate deviation from nominal
+    rate_time_constant: float = 0.5  # s: correlation time of that deviation
+    offset_drift_std: float = 0.03  # rad/s/√s: random walk of the neighbours' common rate offset
     measurement_std: float = 0.02  # m per axis, raw relative measurements (builds R from geometry)
     min_radius: float = 0.05  # m: scans with a Defender closer than this to the target give no gap update
     gap_guard: float = 0.05  # rad: gaps are kept in [gap_guard, 2π − gap_guard]
@@ -83,6 +92,9 @@ class PhaseFilterParams:
     def validate(self) -> None:
         require_positive("initial_std", self.initial_std)
         require_positive("process_std", self.process_std)
+        require_positive("rate_std", self.rate_std)
+        require_range("rate_time_constant", self.rate_time_constant, 1e-3, 1e3)
+        require_positive("offset_drift_std", self.offset_drift_std)
         require_positive("measurement_std", self.measurement_std)
         require_positive("min_radius", self.min_radius)
         require_range("gap_guard", self.gap_guard, 1e-6, 0.5)
@@ -99,6 +111,7 @@ class EncirclementParams:
     k_omega: float = 1.1
     omega_min: float = 0.0
     omega_max: float = 3.0
+    phase_servo_limit: float = 0.2  # rad: waypoint phase at most this far from the measured phase
     height_over_ground: float = 0.5  # h above ẑ_g of Target 1
     height_over_intruder: float = 0.0  # h above Target 2's estimated altitude
 
@@ -111,6 +124,7 @@ class EncirclementParams:
             raise ParameterError("k_omega", f"must be > 1 (Defenders must outrun the target), got {self.k_omega!r}")
         require_non_negative("omega_min", self.omega_min)
         require_positive("omega_max", self.omega_max)
+        require_range("phase_servo_limit", self.phase_servo_limit, 0.0, math.pi)
         if self.omega_min > self.omega_max:
             raise ParameterError("omega_min", "must be <= omega_max")
         require_non_negative("height_over_ground", self.height_over_ground)
@@ -121,19 +135,20 @@ class EncirclementParams:
 class FlockingParams:
     """Olfati-Saber (2006) flocking, Algorithm 2 (SPEC §5.2). Distances m, speeds m/s.
 
-    Defaults measured in closed loop with σ = 0.02 m noise (test_flocking): 10 Defenders keep ≥ 0.6 m
-    apart with these, 0.16 m with spacing 0.7 / c1α 3 / c2α 2.
+    Defaults measured in closed loop with σ = 0.02 m noise (test_flocking): 10 Defenders flocking onto one
+    goal keep ≥ 0.6 m apart with these (0.49 m with c1γ 2 on the earlier spacing 0.85 / c1α 4), and in the
+    ``paper`` scenario every Defender reaches Phase 2 a median 3.3 s after detection (7 s or never before).
     """
 
-    spacing: float = 0.85  # d: desired inter-Defender distance (≥ 0.5 m separation)
+    spacing: float = 0.95  # d: desired inter-Defender distance (≥ 0.5 m separation)
     interaction_ratio: float = 1.2  # r = ratio·d: interaction range
     sigma_epsilon: float = 0.1  # σ-norm parameter ε
     bump_h: float = 0.2  # bump function plateau h ∈ (0, 1)
     action_a: float = 5.0  # φ's a (0 < a ≤ b)
     action_b: float = 5.0
-    c1_alpha: float = 4.0  # gradient gain among Defenders
+    c1_alpha: float = 5.0  # gradient gain among Defenders
     c2_alpha: float = 1.5  # velocity consensus gain
-    c1_gamma: float = 1.0  # navigational feedback position gain toward the target
+    c1_gamma: float = 2.5  # navigational feedback position gain toward the target
     c2_gamma: float = 1.5  # navigational feedback velocity gain
     max_speed: float = 1.0
     arrival_factor: float = 1.5  # leave TRANSITION within arrival_factor·r_min of Target 2
@@ -141,6 +156,9 @@ class FlockingParams:
     velocity_gain: float = 0.4  # weight of a new raw velocity difference in a neighbour's smoothed velocity
     max_velocity_lead: float = 0.5  # m/s: the integrated set-point stays within this of the measured velocity
     response_time: float = 0.14  # s: acceleration feed-forward ≈ 1/(2ζω_n) of the low-level position loop
+    # rad: the γ goal's bearing turns toward the middle of the free arc by at most max(this, arccos(r/ρ));
+    # 0 disables the spreading (goal on the own bearing)
+    rim_max_turn: float = math.pi / 4
 
     def validate(self) -> None:
         for key in ("spacing", "sigma_epsilon", "action_a", "action_b", "c1_alpha", "c2_alpha",
@@ -154,6 +172,7 @@ class FlockingParams:
             raise ParameterError("action_a", "must be <= action_b")
         require_range("velocity_gain", self.velocity_gain, 1e-6, 1.0)
         require_non_negative("response_time", self.response_time)
+        require_range("rim_max_turn", self.rim_max_turn, 0.0, math.pi)
 
 
 @dataclass(frozen=True)
