@@ -1,6 +1,6 @@
-# Parameters of every Defender node (ros2 run target_protection defender_node --name d1 --ros-args
-# --params-file config/defender.yaml). The defaults of target_protection/core/params.py, where each
-# one is documented with its unit; test_ros.py checks that this file and those defaults agree.
+# Parameters of every Defender node: defender_node --name d1 --ros-args --params-file config/defender.yaml
+# Generated from the defaults in target_protection/core/params.py (units and meaning documented there)
+# by `defender_node --dump-params`; test_ros.py checks that the two agree.
 /**:
   ros__parameters:
     control_rate_hz: 100.0
@@ -32,8 +32,8 @@
       offset_drift_std: 0.03, measurement_std: 0.02, min_radius: 0.05, gap_guard: 0.05}
     encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, omega_min: 0.0,
       omega_max: 3.0, phase_servo_limit: 0.2, height_over_ground: 0.5, height_over_intruder: 0.0}
-    flocking: {spacing: 0.85, interaction_ratio: 1.2, sigma_epsilon: 0.1, bump_h: 0.2,
-      action_a: 5.0, action_b: 5.0, c1_alpha: 4.0, c2_alpha: 1.5, c1_gamma: 1.0, c2_gamma: 1.5,
+    flocking: {spacing: 0.95, interaction_ratio: 1.2, sigma_epsilon: 0.1, bump_h: 0.2,
+      action_a: 5.0, action_b: 5.0, c1_alpha: 5.0, c2_alpha: 1.5, c1_gamma: 2.5, c2_gamma: 1.5,
       max_speed: 1.0, arrival_factor: 1.5, association_gate: 0.2, velocity_gain: 0.4,
       max_velocity_lead: 0.5, response_time: 0.14, rim_max_turn: 0.7853981633974483}
     neutralization: {shrink_rate: 0.25, r_stop: 0.02}

@@ -128,9 +128,12 @@ def test_params_file_matches_the_defaults(context: Context) -> None:
 
     from target_protection.core.params import DefenderParams
 
-    document = yaml.safe_load((REPO / "config" / "defender.yaml").read_text())["/**"]["ros__parameters"]
     from target_protection.core.validation import from_mapping
+    from target_protection.ros.defender_node import params_file_text
 
+    text = (REPO / "config" / "defender.yaml").read_text()
+    assert text == params_file_text(), "regenerate: defender_node --dump-params > config/defender.yaml"
+    document = yaml.safe_load(text)["/**"]["ros__parameters"]
     assert from_mapping(DefenderParams, document) == DefenderParams()
     # A bad value in a params file: a clear message and exit status 2 at startup.
     bad = dict(document, encirclement={**document["encirclement"], "k_omega": 0.5})

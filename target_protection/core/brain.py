@@ -87,12 +87,9 @@ class DefenderBrain:
     # ------------------------------------------------------------------ inputs
     def on_odometry(self, odometry: Odometry) -> None:
         """Own pose in own ``odom`` frame (100 Hz). Non-finite or out-of-order samples are refused."""
-        if not (
-            math.isfinite(odometry.stamp)
-            and np.isfinite(odometry.position).all()
-            and np.isfinite(odometry.rotation).all()
-            and np.isfinite(odometry.velocity).all()
-        ):
+        # One sum propagates any NaN or inf: cheaper than three element-wise checks at 100 Hz.
+        total = float(odometry.position.sum() + odometry.rotation.sum() + odometry.velocity.sum())
+        if not (math.isfinite(odometry.stamp) and math.isfinite(total)):
             self.counters.add("odometry_non_finite")
             return
         if self._odometry and odometry.stamp < self._odometry[-1].stamp:

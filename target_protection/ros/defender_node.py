@@ -135,6 +135,20 @@ class DefenderNode(Node):  # type: ignore[misc]
             self._published_phase = telemetry.phase
 
 
+def params_file_text() -> str:
+    """``config/defender.yaml``: every parameter at its default, as a ``--params-file`` for all Defenders."""
+    import yaml
+
+    values = {key: _ros_value(value) for key, value in flatten_dataclass(DefenderParams()).items()}
+    return (
+        "# Parameters of every Defender node: defender_node --name d1 --ros-args --params-file config/defender.yaml\n"
+        "# Generated from the defaults in target_protection/core/params.py (units and meaning documented there)\n"
+        "# by `defender_node --dump-params`; test_ros.py checks that the two agree.\n"
+        + yaml.safe_dump({"/**": {"ros__parameters": dotted_to_nested(values)}}, sort_keys=False,
+                         default_flow_style=None)
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``defender --name d1 [--ros-args --params-file config/defender.yaml ...]``."""
     import argparse
@@ -143,8 +157,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ros_args = args[args.index("--ros-args"):] if "--ros-args" in args else []
     own = args[: len(args) - len(ros_args)]
     parser = argparse.ArgumentParser(prog="defender", description="One Defender's node (its own namespace).")
-    parser.add_argument("--name", required=True, help="Defender name and namespace, e.g. d1")
+    parser.add_argument("--name", help="Defender name and namespace, e.g. d1")
+    parser.add_argument("--dump-params", action="store_true", help="print the default --params-file and exit")
     options = parser.parse_args(own)
+    if options.dump_params:
+        print(params_file_text(), end="")
+        return 0
+    if not options.name:
+        parser.error("--name is required")
     rclpy.init(args=["defender", *ros_args])
     try:
         node = DefenderNode(options.name, parameter_overrides=[Parameter("use_sim_time", value=True)])
