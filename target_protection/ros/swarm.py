@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import json
 import os
 import signal
@@ -47,8 +48,7 @@ class RecorderNode(Node):  # type: ignore[misc]
         self._now_ns = 0
         types = RclpyTypes()
         for name, topic, _ in topics.bag_topics(recorder.defenders):
-            self.create_subscription(types.get(topic.type_name), name,
-                                     lambda data, n=name: self._on_message(n, data),
+            self.create_subscription(types.get(topic.type_name), name, functools.partial(self._on_message, name),
                                      topics.rclpy_qos(topic.qos), raw=True)
         # The outcome event is also read decoded, to know when the run has ended.
         self.create_subscription(types.get(topics.STRING), topics.TRUTH_EVENTS.name, self._on_event,
@@ -137,10 +137,10 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
             record["messages"] = recorder.messages
             record["wall_time_s"] = time.monotonic() - started
             executor.shutdown()
-            recorder.destroy_node()
+            recorder.destroy_node()  # type: ignore[no-untyped-call]
     finally:
         _stop(processes)
-        rclpy.try_shutdown(context=context)
+        rclpy.try_shutdown(context=context)  # type: ignore[attr-defined]
     record["exit_codes"] = {str(p.pid): p.returncode for p in processes}
     if stats_file.exists():
         record["tick_stats"] = json.loads(stats_file.read_text())
