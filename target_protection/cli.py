@@ -106,9 +106,21 @@ def cmd_metrics(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from target_protection.io.bag import replay_offline
+    from target_protection.io.bag import read_log, replay_offline
 
-    return _report(replay_offline(Path(args.bag)), Path(args.out), args.no_figures)
+    out = Path(args.out)
+    if args.offline:
+        return _report(replay_offline(Path(args.bag)), out, args.no_figures)
+    from target_protection.ros.replay import run_replay
+
+    if (out / "bag").exists():
+        raise UsageError(f"{out / 'bag'} exists: choose a new --out")
+    record = run_replay(Path(args.bag), out, wall_timeout_s=args.wall_timeout)
+    _write_json(out / "launch.json", record)
+    extra = {"ros": {key: record.get(key) for key in ("mode", "pids", "ticks", "late_ticks", "wall_time_s",
+                                                       "messages")}}
+    print(f"wrote {out / 'bag'}")
+    return _report(read_log(out / "bag"), out, args.no_figures, extra)
 
 
 def cmd_swarm(args: argparse.Namespace) -> int:
@@ -180,11 +192,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(handler=cmd_metrics)
 
-    p = sub.add_parser("replay", help="feed a bag's odometry and sensing into fresh Defender brains; metrics")
+    p = sub.add_parser("replay", help="feed a bag's odometry and sensing into fresh Defenders; metrics",
+                       description="Feed a bag's odometry and sensing (never its estimates) into fresh Defenders. "
+                                   "Default: one defender_node process per Defender, lock-step on /clock from bag "
+                                   "time, outputs recorded to DIR/bag. --offline: straight into the core, no ROS.")
     p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap)")
     p.add_argument("--out", required=True)
-    p.add_argument("--offline", action="store_true", required=True,
-                   help="straight into the core, no ROS (the only mode so far)")
+    p.add_argument("--offline", action="store_true",
+                   help="straight into DefenderBrain, no ROS: reproduces a headless run's estimates exactly")
+    p.add_argument("--wall-timeout", type=float, default=None, help="ROS replay: give up after this many wall seconds")
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(handler=cmd_replay)
 

@@ -127,7 +127,6 @@ def test_params_file_matches_the_defaults(context: Context) -> None:
     import yaml
 
     from target_protection.core.params import DefenderParams
-
     from target_protection.core.validation import from_mapping
     from target_protection.ros.defender_node import params_file_text
 

@@ -5,10 +5,11 @@ namespace's ``odom`` and ``sensing/*`` (and ``/clock`` through ``use_sim_time``)
 ``cmd/*``, ``estimate/*`` and ``mission/*`` (topic table: :mod:`target_protection.io.topics`).
 
 Timing: every odometry message is one control tick at its stamp. Before stepping, the node hands
-the brain every buffered scan whose stamp is older than that odometry: the three sensing topics of a
-scan share its capture stamp and may arrive in any order, so a scan is complete once a newer
-odometry sample has arrived (the brain processes it at its capture stamp regardless). No wall-clock
-timer drives any logic.
+the brain every complete buffered scan: the three sensing topics of a scan share its capture stamp
+and may arrive in any order; the emulator publishes ``sensing/friendlies`` last (and for every
+scan), so a scan is complete when its friendlies message is in, or at the latest when newer
+odometry arrives (the brain processes it at its capture stamp either way). No wall-clock timer
+drives any logic.
 
 Parameters: every field of :class:`~target_protection.core.params.DefenderParams` under its dotted
 name (``encirclement.k_phi``), declared with a descriptor, loadable from ``config/defender.yaml``
@@ -68,10 +69,12 @@ class DefenderNode(Node):  # type: ignore[misc]
         self._pub = {t.name: self.create_publisher(types.get(t.type_name), t.name, topics.rclpy_qos(t.qos))
                      for t in topics.DEFENDER_TOPICS if t.direction is topics.Direction.OUT}
         sensor = topics.rclpy_qos(topics.QosKind.SENSOR_DATA)
-        self.create_subscription(types.get(topics.ODOM.type_name), topics.ODOM.name, self._on_odometry, sensor)
+        # Sensing first: the executor serves ready subscriptions in creation order, so a scan that
+        # arrived with its tick's odometry is buffered before that odometry steps the brain.
         for topic in (topics.SENSING_TARGET_GROUND, topics.SENSING_INTRUDER, topics.SENSING_FRIENDLIES):
             self.create_subscription(types.get(topic.type_name), topic.name,
                                      lambda message, key=topic.name: self._on_sensing(key, message), sensor)
+        self.create_subscription(types.get(topics.ODOM.type_name), topics.ODOM.name, self._on_odometry, sensor)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     # ---------------------------------------------------------------- parameters
@@ -103,7 +106,10 @@ class DefenderNode(Node):  # type: ignore[misc]
         odometry = msgconv.to_odometry(message)
         now = msgconv.to_nanoseconds(odometry.stamp)
         self.brain.on_odometry(odometry)
-        for stamp in sorted(s for s in self._pending if s < now):
+        # A scan is complete once its friendlies message (published last, every scan) is in, or once
+        # newer odometry shows that nothing more of it can be on the way.
+        ready = [s for s, parts in self._pending.items() if s < now or (s == now and "sensing/friendlies" in parts)]
+        for stamp in sorted(ready):
             parts = self._pending.pop(stamp)
             self.brain.on_scan(msgconv.to_scan(msgconv.from_nanoseconds(stamp), parts.get("sensing/target_ground"),
                                                parts.get("sensing/intruder"), parts.get("sensing/friendlies")))

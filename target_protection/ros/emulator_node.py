@@ -177,7 +177,7 @@ class EmulatorNode(Node):  # type: ignore[misc]
                 m.pose_stamped(msgconv.pose_content(t, truth.defender_positions[i], yaw), "world"))
             out[topics.TRUTH_ODOM_FROM_WORLD.name].publish(m.transform_stamped(
                 msgconv.transform_content(t, transform), topics.frame("{ns}/odom", name), "world"))
-            out[topics.ODOM.name].publish(m.odometry(odometry, f"{name}/odom", f"{name}/base_link"))
+            # Scans before odometry, friendlies last: the Defender then steps this tick with this tick's scan.
             for scan in world.scans(name):
                 ground, intruder, friendlies = m.scan(scan, f"{name}/base_link")
                 if ground is not None:
@@ -185,6 +185,7 @@ class EmulatorNode(Node):  # type: ignore[misc]
                 if intruder is not None:
                     out[topics.SENSING_INTRUDER.name].publish(intruder)
                 out[topics.SENSING_FRIENDLIES.name].publish(friendlies)
+            out[topics.ODOM.name].publish(m.odometry(odometry, f"{name}/odom", f"{name}/base_link"))
         if world.tick % MARKER_PERIOD_TICKS == 0:
             self._markers.publish(self._scene_markers(truth))
         self._published_at = time.perf_counter()

@@ -75,32 +75,74 @@ def _die_with_parent() -> None:
     libc.prctl(1, signal.SIGTERM)
 
 
-def _stop(processes: Sequence[subprocess.Popen[bytes]]) -> None:
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        alive = [p for p in processes if p.poll() is None]
-        if not alive:
-            return
-        for process in alive:
-            process.send_signal(sig)
-        deadline = time.monotonic() + _GRACE_S
-        for process in alive:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                process.wait(timeout=max(0.0, deadline - time.monotonic()))
+def isolated_domain() -> int:
+    """A DDS domain id for this launcher's children (one per launcher process, 100-199)."""
+    return 100 + os.getpid() % 100
+
+
+class Children:
+    """The OS processes of one launch: each child in DDS domain ``domain`` on localhost only, its
+    stdout and stderr in ``logs/<label>.log``, killed with the launcher (``PR_SET_PDEATHSIG``).
+    :meth:`stop` ends them all: SIGINT, then SIGTERM, then SIGKILL, each after a grace period."""
+
+    def __init__(self, logs: Path, domain: int) -> None:
+        self.logs = logs
+        self.env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+        self.processes: dict[str, subprocess.Popen[bytes]] = {}
+        logs.mkdir(parents=True, exist_ok=True)
+
+    def spawn(self, label: str, argv: list[str]) -> None:
+        with (self.logs / f"{label}.log").open("wb") as log:
+            self.processes[label] = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                                                     preexec_fn=_die_with_parent)
+
+    def spawn_defender(self, name: str, params_file: Path | None = None) -> None:
+        """A ``defender_node`` for Defender ``name`` on sim time, with ``params_file`` if given."""
+        ros_args = ["--ros-args", "-p", "use_sim_time:=true"]
+        if params_file is not None:
+            ros_args += ["--params-file", str(params_file)]
+        self.spawn(name, [sys.executable, "-m", "target_protection.ros.defender_node", "--name", name, *ros_args])
+
+    def check_running(self, labels: Sequence[str]) -> None:
+        """RuntimeError if one of these children has exited."""
+        for label in labels:
+            process = self.processes[label]
+            if process.poll() is not None:
+                raise RuntimeError(f"{label} (pid {process.pid}) exited early with status {process.returncode}; "
+                                   f"see {self.logs / (label + '.log')}")
+
+    @property
+    def pids(self) -> dict[str, int]:
+        return {label: p.pid for label, p in self.processes.items()}
+
+    @property
+    def exit_codes(self) -> dict[str, int | None]:
+        """Exit status per PID (negative: the signal that ended it)."""
+        return {str(p.pid): p.returncode for p in self.processes.values()}
+
+    def stop(self) -> None:
+        processes = list(self.processes.values())
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            alive = [p for p in processes if p.poll() is None]
+            if not alive:
+                return
+            for process in alive:
+                process.send_signal(sig)
+            deadline = time.monotonic() + _GRACE_S
+            for process in alive:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    process.wait(timeout=max(0.0, deadline - time.monotonic()))
 
 
 def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, seed: int, out: Path, rate: float,
               wall_timeout_s: float | None = None) -> dict[str, Any]:
     """Run the scenario as separate processes; returns the launch record (PIDs, stats, outcome)."""
-    domain = 100 + os.getpid() % 100
-    env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    domain = isolated_domain()
     out.mkdir(parents=True, exist_ok=True)
     stats_file = out / "tick_stats.json"
-    logs = out / "logs"
-    logs.mkdir(exist_ok=True)
-    python = sys.executable
+    children = Children(out / "logs", domain)
     context = Context()
     rclpy.init(context=context, domain_id=domain)
-    processes: list[subprocess.Popen[bytes]] = []
     record: dict[str, Any] = {"domain_id": domain, "rate": rate}
     try:
         with BagRecorder(out / "bag", scenario.defender_names, scenario.name, seed,
@@ -108,27 +150,18 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
             recorder = RecorderNode(bag, context=context)
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(recorder)
-
-            def spawn(label: str, argv: list[str]) -> None:
-                log = (logs / f"{label}.log").open("wb")
-                processes.append(subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                                  preexec_fn=_die_with_parent))
-
             for name in scenario.defender_names:
-                spawn(name, [python, "-m", "target_protection.ros.defender_node", "--name", name,
-                             "--ros-args", "-p", "use_sim_time:=true"])
-            spawn("emulator", [python, "-m", "target_protection.ros.emulator_node", "--scenario", scenario_name,
-                               "--seed", str(seed), "--rate", str(rate), "--stats", str(stats_file),
-                               *[arg for item in overrides for arg in ("--param", item)]])
-            record["pids"] = {label: p.pid for label, p in zip([*scenario.defender_names, "emulator"], processes,
-                                                               strict=True)}
+                children.spawn_defender(name)
+            children.spawn("emulator", [sys.executable, "-m", "target_protection.ros.emulator_node",
+                                        "--scenario", scenario_name, "--seed", str(seed), "--rate", str(rate),
+                                        "--stats", str(stats_file),
+                                        *[arg for item in overrides for arg in ("--param", item)]])
+            record["pids"] = children.pids
             started = time.monotonic()
-            emulator = processes[-1]
+            emulator = children.processes["emulator"]
             while recorder.outcome is None and emulator.poll() is None:
                 executor.spin_once(timeout_sec=0.1)
-                crashed = [p for p in processes[:-1] if p.poll() is not None]
-                if crashed:
-                    raise RuntimeError(f"a Defender process exited early (pid {crashed[0].pid}); see {logs}")
+                children.check_running(scenario.defender_names)
                 if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
                     raise TimeoutError(f"no outcome after {wall_timeout_s} s of wall time")
             for _ in range(50):  # the last messages in flight
@@ -139,9 +172,9 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
             executor.shutdown()
             recorder.destroy_node()  # type: ignore[no-untyped-call]
     finally:
-        _stop(processes)
+        children.stop()
         rclpy.try_shutdown(context=context)  # type: ignore[attr-defined]
-    record["exit_codes"] = {str(p.pid): p.returncode for p in processes}
+    record["exit_codes"] = children.exit_codes
     if stats_file.exists():
         record["tick_stats"] = json.loads(stats_file.read_text())
     return record
