@@ -289,6 +289,118 @@ def test_bad_inputs_are_refused_and_counted() -> None:
             Flocking(replace(PARAMS, **kwargs))
 
 
+# ---------------------------------------------------------------- γ goal on the circle
+def bearing_of(v: np.ndarray) -> float:
+    return math.atan2(float(v[1]), float(v[0]))
+
+
+def agent_seeing(neighbours_rel: np.ndarray, params: FlockingParams = PARAMS) -> Flocking:
+    """A Flocking whose latest scan (t = 0, nothing propagated yet) holds these horizontal offsets."""
+    agent = Flocking(params)
+    agent.observe(0.0, np.column_stack([neighbours_rel, np.zeros(len(neighbours_rel))]))
+    return agent
+
+
+@pytest.mark.parametrize("scalar_max", [40, 0])
+def test_rim_goal_is_the_middle_of_the_free_arc_within_the_turn_limit(scalar_max: int,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Against a sort-based reference: the goal is on the circle, in this Defender's free arc (no neighbour's
+    bearing between its own and the goal's), equidistant in angle from the two neighbours bounding that arc
+    when unclamped, else turned by exactly the limit max(rim_max_turn, arccos(r/ρ)) toward that middle."""
+    monkeypatch.setattr(flocking, "SCALAR_MAX_NEIGHBOURS", scalar_max)
+    rng = np.random.default_rng(21)
+    radius = 0.5
+    clamped = unclamped = 0
+    for _ in range(300):
+        centre = rng.uniform(-3, 3, 2)
+        rho = rng.uniform(0.2, 4.0)
+        own_bearing = rng.uniform(-math.pi, math.pi)
+        own = centre + rho * np.array([math.cos(own_bearing), math.sin(own_bearing)])
+        k = int(rng.integers(1, 6))
+        angles = rng.uniform(-math.pi, math.pi, k)
+        neighbours = centre + rng.uniform(0.2, 3.0, (k, 1)) * np.column_stack([np.cos(angles), np.sin(angles)])
+        gx, gy = agent_seeing(neighbours - own).rim_goal(own, centre, radius)
+        goal = np.array([gx, gy]) - centre
+        assert np.linalg.norm(goal) == pytest.approx(radius, abs=1e-12)
+        offsets = np.sort((np.arctan2(neighbours[:, 1] - centre[1], neighbours[:, 0] - centre[0]) - own_bearing)
+                          % (2 * math.pi))
+        successor, predecessor = offsets[0], offsets[-1] - 2 * math.pi  # the free arc is (predecessor, successor)
+        middle = 0.5 * (successor + predecessor)
+        limit = max(PARAMS.rim_max_turn, math.acos(radius / rho) if rho > radius else 0.0)
+        turn = (bearing_of(goal) - own_bearing + math.pi) % (2 * math.pi) - math.pi
+        assert predecessor < turn < successor
+        if abs(middle) <= limit:
+            unclamped += 1
+            assert turn == pytest.approx(middle, abs=1e-9)
+            assert turn - predecessor == pytest.approx(successor - turn, abs=1e-9)
+        else:
+            clamped += 1
+            assert turn == pytest.approx(math.copysign(limit, middle), abs=1e-9)
+    assert clamped > 50 and unclamped > 50
+
+
+def test_rim_goal_without_neighbours_or_turn_and_on_the_centre() -> None:
+    centre, own = np.array([1.0, -2.0]), np.array([3.0, -1.0])
+    on_own_bearing = centre + 0.5 * (own - centre) / np.linalg.norm(own - centre)
+    np.testing.assert_allclose(agent_seeing(np.zeros((0, 2))).rim_goal(own, centre, 0.5), on_own_bearing, atol=1e-12)
+    no_turn = replace(PARAMS, rim_max_turn=0.0)
+    np.testing.assert_allclose(agent_seeing(np.array([[0.1, 0.3]]), no_turn).rim_goal(own, centre, 0.5),
+                               on_own_bearing, atol=1e-12)
+    assert agent_seeing(np.array([[0.1, 0.3]])).rim_goal(centre, centre, 0.5) == (1.0, -2.0)
+    # one neighbour straight ahead CCW by 90° on the circle, own point on the circle (ρ = r): turn by the floor
+    agent = agent_seeing(np.array([[-0.5, 0.5]]))  # own (0.5, 0), neighbour (0, 0.5), centre 0
+    gx, gy = agent.rim_goal(np.array([0.5, 0.0]), np.zeros(2), 0.5)
+    assert bearing_of(np.array([gx, gy])) == pytest.approx(-PARAMS.rim_max_turn, abs=1e-12)
+
+
+def test_rim_goal_is_frame_equivariant_and_label_free() -> None:
+    rng = np.random.default_rng(8)
+    own, centre = rng.normal(0, 1, 2), rng.normal(0, 1, 2)
+    neighbours = rng.normal(0, 1, (4, 2))
+    reference = np.array(agent_seeing(neighbours - own).rim_goal(own, centre, 0.7))
+    for yaw, shift in ((1.3, np.array([2.0, -5.0])), (-2.9, np.array([0.1, 0.4]))):
+        R = rot(yaw)[:2, :2]
+        order = rng.permutation(4)
+        moved = agent_seeing((neighbours[order] - own) @ R.T).rim_goal(R @ own + shift, R @ centre + shift, 0.7)
+        np.testing.assert_allclose(moved, R @ reference + shift, atol=1e-12)
+
+
+def test_rim_goal_uses_neighbours_propagated_to_now() -> None:
+    """Between scans the neighbours used are the tracked ones, propagated exactly like the α-terms: the same
+    goal as from a scan taken now."""
+    own_velocity = np.array([0.3, -0.1, 0.0])
+    q0 = np.array([[0.8, 0.2, 0.0], [-0.5, 0.9, 0.0]])
+    velocities = np.array([[-0.2, 0.1, 0.0], [0.25, 0.3, 0.0]])
+    agent = Flocking(PARAMS)
+    own0, centre = np.array([1.0, 1.0]), np.array([2.5, 2.0])
+    for tick in range(17):
+        t = tick * DT
+        if tick % 10 == 0:
+            agent.observe(t, q0 + (velocities - own_velocity) * t)
+        if tick < 16:
+            agent.command(DT, own_velocity, np.array([1.0, 0.0, 0.0]), np.zeros(3))
+    t = 16 * DT
+    own = own0 + own_velocity[:2] * t
+    rel_now = (q0 + (velocities - own_velocity) * t)[:, :2]
+    np.testing.assert_allclose(agent.rim_goal(own, centre, 0.5), agent_seeing(rel_now).rim_goal(own, centre, 0.5),
+                               atol=1e-9)
+
+
+def test_rim_goals_converge_to_equal_spacing() -> None:
+    """Each Defender stepping toward its goal is the cyclic averaging whose fixed point is equal spacing."""
+    rng = np.random.default_rng(3)
+    radius = 0.5
+    for n in (2, 3, 5, 8):
+        bearings = rng.uniform(-0.4, 0.4, n)  # all bunched on one side
+        for _ in range(4000):
+            points = radius * np.column_stack([np.cos(bearings), np.sin(bearings)])
+            goals = [bearing_of(np.array(agent_seeing(np.delete(points, i, axis=0) - points[i]).rim_goal(
+                points[i], np.zeros(2), radius))) for i in range(n)]
+            bearings = bearings + 0.05 * ((np.array(goals) - bearings + math.pi) % (2 * math.pi) - math.pi)
+        gaps = np.diff(np.sort(bearings % (2 * math.pi)), append=np.sort(bearings % (2 * math.pi))[0] + 2 * math.pi)
+        np.testing.assert_allclose(gaps, 2 * math.pi / n, atol=1e-3)
+
+
 # ---------------------------------------------------------------- closed loop
 def start_positions(rng: np.random.Generator, n: int, low: float = 0.6, high: float = 1.5) -> np.ndarray:
     """n points, each 0.6–1.5 m from an earlier one and ≥ 0.6 m from all."""
@@ -366,8 +478,8 @@ def test_three_defenders_converge_without_coming_closer_than_half_a_metre(model:
     result = fly(3, seed, model)
     assert result["separation"] >= 0.5
     assert result["arrival"] <= 8.0  # 5 m away: someone is within the Phase-2 arrival radius 1.5 r_min
-    # A triangle (circumradius < 0.5 m) or, after a head-on approach, a line of lattice spacing 0.85 m.
-    assert result["spread"] <= 0.95
+    # A triangle (circumradius < 0.55 m) or, after a head-on approach, a line at the lattice spacing.
+    assert result["spread"] <= PARAMS.spacing + 0.1
     assert result["centroid"] <= 0.15
     assert result["velocity"] <= 0.3
 
@@ -379,7 +491,7 @@ def test_ten_defenders_converge_without_coming_closer_than_half_a_metre(model: s
     assert result["separation"] >= 0.5
     assert result["arrival"] <= 8.0
     assert result["centroid"] <= 0.2
-    assert result["spread"] <= 1.8  # a 10-Defender lattice with 0.85 m spacing around the goal
+    assert result["spread"] <= 1.8  # a 10-Defender lattice with 0.95 m spacing around the goal
     assert result["velocity"] <= 0.35
 
 
@@ -406,3 +518,63 @@ def test_noise_free_flock_settles_on_the_force_balance() -> None:
     assert result["separation"] >= 0.5 and result["velocity"] <= 1e-3
     pairs = result["final_distances"][np.triu_indices(3, 1)]
     np.testing.assert_allclose(pairs, side, atol=1e-4)
+
+
+def approach(params: FlockingParams, seed: int, duration: float = 15.0) -> tuple[float, float]:
+    """Two Defenders 3 m from Target 2 (at rest), 0.3 rad apart, fly to their rim goals (r = 0.5 m) past a
+    third that already sits on the circle on their side (it hovers; it is seen, unlabelled, like any other).
+    SPEC §7 vehicle loop, σ = 0.02 m, own odom frames. Returns the minimum separation of all three (m) and
+    the time both movers are within the Phase-2 arrival radius 0.75 m (s; inf if not within ``duration``)."""
+    rng = np.random.default_rng(seed)
+    radius, centre = 0.5, np.array([0.0, 0.0, 0.8])
+    approach_bearing = math.pi + rng.uniform(-0.2, 0.2)
+    sitter = centre + radius * np.array([-1.0, 0.0, 0.0])
+    q = np.array([centre + 3.0 * np.array([math.cos(b), math.sin(b), 0.0])
+                  for b in (approach_bearing - 0.15, approach_bearing + 0.15)])
+    v = np.zeros((2, 3))
+    frames = [rot(rng.uniform(-math.pi, math.pi)) for _ in range(2)]
+    agents = [Flocking(params) for _ in range(2)]
+    delay_line = [(q.copy(), np.zeros((2, 3)))] * 2
+    separation, arrival = math.inf, [math.inf, math.inf]
+    for step in range(round(duration / DT)):
+        t = step * DT
+        if step % 10 == 0:
+            everyone = np.vstack([q, sitter])
+            for i, (agent, R) in enumerate(zip(agents, frames, strict=True)):
+                rel = np.delete(everyone - q[i], i, axis=0) @ R + rng.normal(0.0, 0.02, (2, 3))
+                agent.observe(t, rel[rng.permutation(2)])
+        velocity_cmd = np.zeros((2, 3))
+        for i, (agent, R) in enumerate(zip(agents, frames, strict=True)):
+            own, target = R.T @ q[i], R.T @ centre
+            gx, gy = agent.rim_goal(own[:2], target[:2], radius)
+            out = agent.command(DT, R.T @ v[i], np.array([gx, gy, target[2]]) - own, np.zeros(3))
+            velocity_cmd[i] = R @ out.velocity
+        delay_line.append((q + velocity_cmd * DT, velocity_cmd))
+        waypoint, feed_forward = delay_line.pop(0)
+        acceleration = 16.0 * (waypoint - q) + 7.2 * (feed_forward - v)
+        acceleration *= np.minimum(1.0, 3.0 / np.maximum(np.linalg.norm(acceleration, axis=1), 1e-12))[:, None]
+        v = v + acceleration * DT
+        v *= np.minimum(1.0, 1.0 / np.maximum(np.linalg.norm(v, axis=1), 1e-12))[:, None]
+        q = q + v * DT
+        everyone = np.vstack([q, sitter])
+        distances = np.linalg.norm(everyone[:, None, :] - everyone[None, :, :], axis=2) + np.eye(3) * 1e9
+        separation = min(separation, float(distances.min()))
+        for i in range(2):
+            if arrival[i] == math.inf and math.hypot(*(q[i, :2] - centre[:2])) <= 0.75:
+                arrival[i] = t
+    return separation, max(arrival)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_spread_goals_lead_past_a_defender_already_on_the_circle(seed: int) -> None:
+    separation, arrival = approach(PARAMS, seed)
+    assert separation >= 0.6
+    assert arrival <= 6.5  # 2.25 m at ≤ 1 m/s, then around the sitter
+
+
+def test_goals_on_the_own_bearing_stall_behind_a_defender_on_the_circle() -> None:
+    """The local minimum this goal choice removes: with the goal on the own bearing and the earlier gains
+    (c1γ = 1, d = 0.85 m, c1α = 4) the sitter's repulsion holds both movers outside the arrival radius."""
+    stalled = replace(PARAMS, rim_max_turn=0.0, c1_gamma=1.0, spacing=0.85, c1_alpha=4.0)
+    separation, arrival = approach(stalled, 0)
+    assert separation >= 0.6 and arrival == math.inf

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from scipy import stats
 
 from target_protection.core.types import Command, SensorScan
 from target_protection.sim.scenario import SIM_DT, load_scenario
-from target_protection.sim.targets import GroundTarget, GroundTargetParams
+from target_protection.sim.targets import GroundTarget, GroundTargetParams, Intruder, IntruderParams
 from target_protection.sim.vehicles import Vehicle, VehicleParams
 from target_protection.sim.world import World, WorldTruth, to_odom
 
@@ -375,7 +376,8 @@ def horizontal(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def test_attacker_breaches_an_undefended_target() -> None:
-    w = world(3, intruder__attack_start_s=1.0)
+    w = world(3, intruder__attack_start_s=1.0, duration_s=600.0)
+    params = w.scenario.intruder
     assert not w.truth.intruder_present
     speeds: list[float] = []
     while w.outcome is None:
@@ -388,8 +390,8 @@ def test_attacker_breaches_an_undefended_target() -> None:
             assert truth.intruder_position[2] == pytest.approx(0.8)
         if truth.intruder_present:
             speeds.append(float(np.hypot(*truth.intruder_velocity[:2])))
-            if horizontal(truth.intruder_position, truth.ground_position) > 1.2:  # before the dive
-                assert 0.45 <= truth.intruder_position[2] <= 1.15
+            # the evasive set-point stays in [floor, ceiling]; the vehicle follows it with a small overshoot
+            assert params.min_altitude_m - 0.03 <= truth.intruder_position[2] <= params.max_altitude_m + 0.03
     truth = w.truth
     events = w.events()
     assert w.outcome == "breached"
@@ -398,6 +400,82 @@ def test_attacker_breaches_an_undefended_target() -> None:
     assert events["attack_start"] < events["intruder_entered_yellow"] < events["breach"] == w.t  # type: ignore[operator]
     assert events["intercept"] is None and truth.intercepted_by is None
     assert max(speeds) <= 0.30 + 0.02  # pursuit speed U(0.15, 0.30) plus transients
+
+
+def test_undefended_target_is_breached_by_most_attacks() -> None:
+    """Without the dive Target 2 breaches only when its altitude walk takes it low (set-point ≤ 0.5 m) while
+    over Target 1: later than with the dive, but nearly every undefended attack still gets through."""
+    times: dict[bool, list[float]] = {}
+    for dive in (False, True):
+        times[dive] = []
+        for seed in range(2000, 2020):
+            w = world(seed, intruder__attack_start_s=1.0, intruder__dive=dive, duration_s=600.0)
+            while w.outcome is None:
+                w.step({})
+            if w.outcome == "breached":
+                times[dive].append(w.t - 1.0)
+    assert len(times[False]) >= 18 and len(times[True]) == 20
+    # pursuit from 6 m at <= 0.3 m/s takes >= 19 s; the walk adds tens of seconds over the target
+    assert 19.0 < np.median(times[True]) < np.median(times[False]) < 300.0
+
+
+def test_evasive_altitude_is_a_clamped_random_walk() -> None:
+    """The set-point starts at the base altitude and steps U(−0.3, 0.3) m every U(2, 4) s, each step from the
+    previous set-point (a walk, not a redraw around the base), clamped to [floor, ceiling]."""
+    dt = SIM_DT
+    wide = replace(IntruderParams(), base_altitude_m=50.0, min_altitude_m=0.0, max_altitude_m=100.0)
+    intruder = Intruder(wide, dt, np.random.default_rng(4), (0.0, 0.0))
+    values = [intruder.altitude_setpoint]
+    holds: list[int] = []
+    ticks = 0
+    for _ in range(400_000):  # 4000 s, ~1300 steps, none clamped
+        intruder.step(0.0, 0.0, 0.2)
+        ticks += 1
+        if intruder.altitude_setpoint != values[-1]:
+            values.append(intruder.altitude_setpoint)
+            holds.append(ticks)
+            ticks = 0
+    assert values[0] == 50.0
+    steps = np.diff(values)
+    assert stats.kstest(steps, stats.uniform(-0.3, 0.6).cdf).pvalue > 0.01
+    assert stats.kstest(np.array(holds) * dt, stats.uniform(2.0, 2.0).cdf).pvalue > 0.01
+    assert abs(stats.pearsonr(steps[:-1], steps[1:]).statistic) < 0.1  # independent increments
+    # a walk: the displacement after k steps has variance k·0.3²/3 (a redraw would keep it at 0.03)
+    k = 25
+    walk = np.array(values)
+    displacement = walk[k::k] - walk[:-k:k]  # ~50 disjoint windows
+    assert 0.6 * k * 0.03 < float(np.mean(displacement**2)) < 1.5 * k * 0.03
+
+    params = IntruderParams()
+    intruder = Intruder(params, dt, np.random.default_rng(5), (0.0, 0.0))
+    setpoints = []
+    for _ in range(200_000):
+        intruder.step(0.0, 0.0, 0.2)
+        setpoints.append(intruder.altitude_setpoint)
+    setpoints_array = np.array(setpoints)
+    assert setpoints_array.min() == params.min_altitude_m and setpoints_array.max() == params.max_altitude_m
+    assert 0.05 < float(np.mean(setpoints_array <= 0.5)) < 0.5  # low enough to breach for a real share of time
+
+
+def test_dive_option_aims_at_the_marker() -> None:
+    """The dive (not SPEC's, off by default) changes nothing beyond dive_distance_m and breaches sooner."""
+    trajectories: dict[bool, np.ndarray] = {}
+    for dive in (False, True):
+        w = world(3, intruder__attack_start_s=1.0, intruder__dive=dive, duration_s=600.0)
+        rows = []
+        while w.outcome is None:
+            w.step({})
+            truth = w.truth
+            if truth.intruder_present:
+                rows.append((horizontal(truth.intruder_position, truth.ground_position), *truth.intruder_position))
+        assert w.outcome == "breached"
+        trajectories[dive] = np.array(rows)
+    walk, diving = trajectories[False], trajectories[True]
+    assert len(diving) < len(walk)
+    first_inside = int(np.argmax(diving[:, 0] <= 1.0))
+    # identical until the first time within dive_distance (+ the 20 ms command lag)
+    np.testing.assert_array_equal(diving[: first_inside + 2], walk[: first_inside + 2])
+    assert diving[-1, 3] <= 0.2 + 0.3  # came down to within breach distance of the marker height
 
 
 def test_retreat_feint_then_real_attack() -> None:

@@ -42,14 +42,21 @@ Decisions (ours, beyond the paper):
   measured velocity (anti-windup when the vehicle cannot follow) and saturated at ``max_speed``; the command
   adds the acceleration feed-forward ``response_time·u``, which cancels the loop's first-order lag (a
   mismatched value degrades gracefully: see the tests).
+* **Goal on the circle, spread around it** (:meth:`Flocking.rim_goal`). The γ-agent is not Target 2's centre
+  but a point of the r_min circle around it, turned from the Defender's own bearing toward the middle of
+  the free arc between its seen neighbours. With the goal on the own bearing, Defenders arriving from one
+  side stall: the α-repulsion of the first one on the circle balances the pull of the others toward
+  their points just behind it (1.2 m from Target 2 for 5–9 s in the ``paper`` scenario).
 
 **Tuning.** At sub-metre spacings the σ-norm is ≈ ‖z‖²/2, so φ works in its linear range and the pair force
-is ≈ c1α (a+b)/2 ρ_h (‖z‖² − d²)/2 ‖z‖: bounded, strongest near d/√3. Every Defender is pulled toward the
-same goal point (up to c1γ), which compresses the lattice; the repulsion must carry that load above 0.5 m.
-Spacing d = 0.85 m (repulsion peak ≈ 0.49 m), c1α = 4 and c2α = 1.5 (with a = b = 5, h = 0.2, ε = 0.1,
-c1γ = 1, c2γ = 1.5) keep 3- and 10-Defender flocks ≥ 0.6 m apart from 0.6 m starts with σ = 0.02 m noise;
-with d = 0.7 m, c1α = 3, c2α = 2 a 10-Defender flock compresses to 0.16 m. The three settle into an
-equilateral triangle of side 0.806 m (or, after a head-on approach, a line at the lattice spacing).
+is ≈ c1α (a+b)/2 ρ_h (‖z‖² − d²)/2 ‖z‖: bounded, strongest near d/√3. The pull toward the goal (up to c1γ)
+compresses the lattice; the repulsion must carry that load above 0.5 m. Spacing d = 0.95 m, c1α = 5 (repulsion
+peak 3.77 m/s² at 0.54 m; one full pull c1γ = 2.5 m/s² is balanced at 0.74 m), c2α = 1.5, a = b = 5, h = 0.2,
+ε = 0.1, c2γ = 1.5 keep 3- and 10-Defender flocks that all fly to one goal ≥ 0.6 m apart from 0.6 m starts
+with σ = 0.02 m noise (c1γ = 2 with d = 0.85 m, c1α = 4: 0.49 m). The pull sets the speed: c1γ/c2γ
+= 1.7 m/s exceeds max_speed, so the cruise is at full speed (c1γ = 1 cruised at 0.67 m/s and made Phase 2
+entry 7 s after detection). The three settle into an equilateral triangle of side 0.879 m (or, after a
+head-on approach, a line at the lattice spacing).
 """
 
 from __future__ import annotations
@@ -246,6 +253,57 @@ class Flocking:
         self._rows = self._float_rows()
         self._shift_x = self._shift_y = 0.0
         self._elapsed = 0.0
+
+    def rim_goal(self, own_xy: Vector, centre_xy: Vector, radius: float) -> tuple[float, float]:
+        """The γ-agent's goal on the circle of ``radius`` (m) around ``centre_xy``, away from seen neighbours.
+
+        own_xy, centre_xy: (2,) m in ``odom``. Returns the goal (x, y), m.
+
+        Its bearing from the centre is the own bearing φ_i turned by (a⁺ − a⁻)/2, where a⁺ and a⁻ are the
+        angles around the centre, in (0, 2π), from φ_i to the nearest neighbour counter-clockwise and clockwise:
+        the middle of the free arc this Defender is in (the opposite side of a single neighbour; the own
+        bearing without one). Each Defender thereby heads for the middle between its two neighbours, the
+        cyclic averaging whose fixed point is equal spacing, and the pull gets a tangential part that slides it
+        around a Defender already on the circle instead of stalling against that Defender's α-repulsion (an
+        equilibrium of pull and repulsion, Olfati-Saber's local minimum). The turn is limited to
+        max(rim_max_turn, arccos(r/ρ)) at distance ρ from the centre: within arccos(r/ρ) the straight line
+        to the goal stays outside the circle, so far away the Defenders fan out toward its two sides, and
+        close by the goal stays ahead along the circle instead of across it (through Target 2).
+        ``rim_max_turn`` = 0 disables the turn. Neighbours are the latest scan's, propagated to now like the
+        α-terms. A Defender on the centre gets the centre.
+        """
+        cx, cy = float(centre_xy[0]), float(centre_xy[1])
+        dx, dy = float(own_xy[0]) - cx, float(own_xy[1]) - cy
+        squared = dx * dx + dy * dy
+        if squared < 1e-12:
+            return cx, cy
+        own_bearing = math.atan2(dy, dx)
+        bearing = own_bearing
+        floor = self.params.rim_max_turn
+        if floor > 0.0:
+            ahead = behind = math.inf
+            for qx, qy in self._offsets_now():
+                nx, ny = dx + qx, dy + qy
+                if nx * nx + ny * ny < 1e-12:
+                    continue  # a neighbour on the centre has no bearing
+                angle = (math.atan2(ny, nx) - own_bearing) % math.tau
+                ahead = min(ahead, angle)
+                behind = min(behind, math.tau - angle)
+            if ahead < math.inf:
+                distance = math.sqrt(squared)
+                limit = max(floor, math.acos(radius / distance)) if distance > radius else floor
+                bearing += max(-limit, min(limit, 0.5 * (ahead - behind)))
+        return cx + radius * math.cos(bearing), cy + radius * math.sin(bearing)
+
+    def _offsets_now(self) -> list[tuple[float, float]]:
+        """Horizontal relative positions (m, ``odom``) of the latest scan's neighbours, propagated to now."""
+        elapsed, sx, sy = self._elapsed, self._shift_x, self._shift_y
+        if self._rows or not self._positions.shape[0]:
+            return [(px + nvx * elapsed - sx, py + nvy * elapsed - sy) if known else (px, py)
+                    for px, py, nvx, nvy, known in self._rows]
+        known = self._known[:, None]
+        rel = np.where(known, self._positions + self._velocities * elapsed - np.array([sx, sy]), self._positions)
+        return [(float(x), float(y)) for x, y in rel]
 
     def command(self, dt: float, own_velocity: Vector, goal_rel: Vector, goal_velocity: Vector) -> FlockingCommand:
         """One control step: Olfati-Saber's u_i and the velocity set-point that integrates it over ``dt``.

@@ -6,8 +6,17 @@ sensors see, and the point the estimators' z_g refers to) is ``marker_height`` a
 
 Target 2 is a multirotor with its own position controller (:class:`~target_protection.sim.vehicles.Vehicle`)
 whose set-point is a "carrot" that moves toward Target 1's current position at the attacker's
-pursuit speed, with an evasive altitude and a terminal dive. Optionally it feints first: approach,
-retreat out of the yellow zone, wait, then the real attack.
+pursuit speed, with an evasive altitude. Optionally it feints first: approach, retreat out of the
+yellow zone, wait, then the real attack.
+
+Evasive altitude (decision, SPEC §7 "set-point steps U(−0.3, 0.3) m every U(2, 4) s (floor 0.3 m)"):
+a random walk of the altitude set-point, starting at ``base_altitude_m`` and clamped to
+[``min_altitude_m``, ``max_altitude_m``]. It breaches only when it happens to be low (within 0.3 m 3D
+of a marker 0.2 m above the ground: set-point ≤ 0.5 m) while over Target 1. Undefended, in the
+``paper`` scenario, 198 of 200 attacks (seeds 1000–1199) still breach within 600 s, a median 57 s
+after they start (80 % within the 180 s timeout). The terminal ``dive`` toward Target 1's marker height
+within ``dive_distance_m`` is not SPEC's and is off by default; with it every attack breaches, a median
+26 s after it starts.
 
 Every random draw comes from the Generator handed in (one stream per target), so the targets do not
 depend on how many Defenders there are or on the sensor options.
@@ -124,10 +133,12 @@ class IntruderParams:
     start_distance_m: float = 6.0  # horizontal, from Target 1, at a random bearing
     base_altitude_m: float = 0.8
     speed: tuple[float, float] = (0.15, 0.30)  # pursuit speed U(a, b), drawn once
-    altitude_offset_max_m: float = 0.3  # evasive set-point: base + U(−max, max)
-    altitude_hold_s: tuple[float, float] = (2.0, 4.0)  # ... redrawn every U(a, b)
+    altitude_step_max_m: float = 0.3  # evasive set-point random walk: steps U(−max, max) ...
+    altitude_hold_s: tuple[float, float] = (2.0, 4.0)  # ... every U(a, b)
     min_altitude_m: float = 0.3  # floor of the evasive set-point
-    dive_distance_m: float = 1.0  # within this of Target 1: dive to its marker height
+    max_altitude_m: float = 1.5  # ceiling of the evasive set-point
+    dive: bool = False  # not SPEC: within dive_distance_m (horizontal) of Target 1, aim at its marker height
+    dive_distance_m: float = 1.0
     breach_distance_m: float = 0.3  # 3D, to Target 1's tracked point
     capture_radius_m: float = 0.10  # 3D, to any Defender
     retreat: bool = False  # feint once: approach, retreat, wait, attack
@@ -143,9 +154,13 @@ class IntruderParams:
         require_positive("start_distance_m", self.start_distance_m)
         require_positive("base_altitude_m", self.base_altitude_m)
         require_interval("speed", self.speed, 1e-3)
-        require_non_negative("altitude_offset_max_m", self.altitude_offset_max_m)
+        require_non_negative("altitude_step_max_m", self.altitude_step_max_m)
         require_interval("altitude_hold_s", self.altitude_hold_s, 1e-3)
         require_non_negative("min_altitude_m", self.min_altitude_m)
+        if not self.min_altitude_m <= self.base_altitude_m <= self.max_altitude_m:
+            raise ParameterError("base_altitude_m", f"must lie in [min_altitude_m, max_altitude_m] = "
+                                 f"[{self.min_altitude_m}, {self.max_altitude_m}], got {self.base_altitude_m}")
+        require_bool("dive", self.dive)
         require_non_negative("dive_distance_m", self.dive_distance_m)
         require_positive("breach_distance_m", self.breach_distance_m)
         require_positive("capture_radius_m", self.capture_radius_m)
@@ -173,8 +188,8 @@ class IntruderMode(str, Enum):
 class Intruder:
     """Target 2 after it has appeared: behaviour (carrot set-point) on top of a :class:`Vehicle`."""
 
-    __slots__ = ("_alt_ticks", "_alt_z", "_cx", "_cy", "_dt", "_hold_ticks", "_p", "_rng", "mode", "pursuit_speed",
-                 "vehicle")
+    __slots__ = ("_alt_ticks", "_cx", "_cy", "_dt", "_hold_ticks", "_p", "_rng", "altitude_setpoint", "mode",
+                 "pursuit_speed", "vehicle")
 
     def __init__(self, params: IntruderParams, dt: float, rng: np.random.Generator,
                  target_xy: tuple[float, float]) -> None:
@@ -189,22 +204,25 @@ class Intruder:
         self.pursuit_speed = float(rng.uniform(*params.speed))
         self.mode = IntruderMode.APPROACH if params.retreat else IntruderMode.ATTACK
         self._cx, self._cy = x, y  # carrot (horizontal set-point), m
-        self._alt_z = params.base_altitude_m
-        self._alt_ticks = 0
+        self.altitude_setpoint = params.base_altitude_m  # evasive altitude set-point, m (world z)
         self._hold_ticks = 0
-        self._draw_altitude()
+        self._alt_ticks = self._draw_hold()
 
-    def _draw_altitude(self) -> None:
-        p, rng = self._p, self._rng
-        offset = float(rng.uniform(-p.altitude_offset_max_m, p.altitude_offset_max_m))
-        self._alt_z = max(p.min_altitude_m, p.base_altitude_m + offset)
-        self._alt_ticks = max(1, round(float(rng.uniform(*p.altitude_hold_s)) / self._dt))
+    def _draw_hold(self) -> int:
+        """Ticks until the next evasive altitude step."""
+        return max(1, round(float(self._rng.uniform(*self._p.altitude_hold_s)) / self._dt))
+
+    def _step_altitude(self) -> None:
+        p = self._p
+        step = float(self._rng.uniform(-p.altitude_step_max_m, p.altitude_step_max_m))
+        self.altitude_setpoint = min(p.max_altitude_m, max(p.min_altitude_m, self.altitude_setpoint + step))
+        self._alt_ticks = self._draw_hold()
 
     def step(self, tx: float, ty: float, tz: float) -> IntruderMode | None:
         """Advance by dt toward Target 1's tracked point (tx, ty, tz) m; returns the new mode on a change."""
         p, dt, veh = self._p, self._dt, self.vehicle
         if self._alt_ticks == 0:
-            self._draw_altitude()
+            self._step_altitude()
         self._alt_ticks -= 1
         changed: IntruderMode | None = None
         horizontal = math.hypot(tx - veh.x, ty - veh.y)
@@ -231,7 +249,7 @@ class Intruder:
             self._cx += advance * dx / gap
             self._cy += advance * dy / gap
             fx, fy = speed * dx / gap, speed * dy / gap
-        z = tz if horizontal <= p.dive_distance_m else self._alt_z
+        z = tz if p.dive and horizontal <= p.dive_distance_m else self.altitude_setpoint
         setpoint = veh.delay((self._cx, self._cy, z, fx, fy, 0.0))
         assert setpoint is not None  # the intruder's own set-point is always present
         veh.advance(*setpoint)
