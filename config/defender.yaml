@@ -18,7 +18,7 @@
       zupt_yaw_rate_std: 0.33
     target_aerial:
       initial_std: [1.0, 1.0, 3.141592653589793, 0.5, 0.3, 0.2]
-      process_std: [0.1, 0.1, 0.5, 0.5, 0.3, 0.2]
+      process_std: [0.03, 0.03, 0.2, 0.3, 0.1, 0.07]
       measurement_std: 0.02
       gate_probability: 0.999
       lost_after_rejections: 5

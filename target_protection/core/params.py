@@ -62,10 +62,13 @@ class TargetFilterParams:
 
 
 def _aerial_filter() -> TargetFilterParams:
-    """Target 2 profile: covariance relaxation of x, y and z_g (SPEC §3, paper §III-C)."""
+    """Target 2 profile: covariance relaxation of x, y and z_g (SPEC §3, paper §III-C): position noise
+    twice the ground profile's and z_g 700× (the attacker's altitude steps), no ZUPT. Tuned on seeds
+    1000–1015 of ``paper`` (Phase 2 RMSE 0.0325 m with (0.1, 0.1, 0.5, 0.5, 0.3, 0.2), 0.0259 m with
+    these; max |ε_z| unchanged at 0.055 m) and checked on 1016–1049 (success 34/34)."""
     return TargetFilterParams(
         initial_std=(1.0, 1.0, math.pi, 0.5, 0.3, 0.2),
-        process_std=(0.1, 0.1, 0.5, 0.5, 0.3, 0.2),
+        process_std=(0.03, 0.03, 0.2, 0.3, 0.1, 0.07),
         zupt_enabled=False,
     )
 
