@@ -14,19 +14,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import mcap.reader as mcap_reader
+import mcap_ros2.decoder as mcap_ros2_decoder
 import numpy as np
 import pytest
 import yaml
+from rosbags.rosbag2 import Reader
 
 from target_protection.io import messages as msgs
 from target_protection.io import topics as tp
 from target_protection.io.bag import record_run
 from target_protection.sim.runner import RunResult
 from target_protection.sim.scenario import load_scenario
-
-mcap_reader = pytest.importorskip("mcap.reader")
-mcap_ros2_decoder = pytest.importorskip("mcap_ros2.decoder")
-from rosbags.rosbag2 import Reader  # noqa: E402
 
 SHORT = {"duration_s": 10.0, "intruder.attack_start_s": 6.0}
 SEED = 11
@@ -126,7 +125,7 @@ def _domain() -> int:
 
 @pytest.fixture
 def ros_context() -> Iterator[Any]:
-    rclpy = pytest.importorskip("rclpy")
+    import rclpy
     from rclpy.context import Context
 
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"

@@ -12,17 +12,17 @@ import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
-rclpy = pytest.importorskip("rclpy")
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
 
-from target_protection.analysis.metrics import compute_metrics  # noqa: E402
-from target_protection.analysis.runlog import world_to_odom  # noqa: E402
-from target_protection.io.bag import read_log  # noqa: E402
-from target_protection.ros.defender_node import DefenderNode  # noqa: E402
-from target_protection.ros.emulator_node import EmulatorNode, spin_until_finished  # noqa: E402
-from target_protection.sim.scenario import load_scenario, parse_overrides  # noqa: E402
+from target_protection.analysis.metrics import compute_metrics
+from target_protection.analysis.runlog import world_to_odom
+from target_protection.io.bag import read_log
+from target_protection.ros.defender_node import DefenderNode
+from target_protection.ros.emulator_node import EmulatorNode, spin_until_finished
+from target_protection.sim.scenario import load_scenario, parse_overrides
 
 # A quick attack: Target 2 starts 4.2 m out at t = 6 s (the yellow zone is 3.5 m).
 SHORT = {"duration_s": 40.0, "intruder.attack_start_s": 6.0, "intruder.start_distance_m": 4.2}

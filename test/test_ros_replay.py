@@ -26,7 +26,6 @@ import numpy as np
 import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-pytest.importorskip("rclpy")
 
 from rosbags.rosbag2 import Reader
 
