@@ -8,9 +8,11 @@ and consumes every Defender's ``cmd/position`` + ``cmd/velocity``.
 
 Tick k at sim time t: step the world with the commands stamped t that have arrived (a Defender
 whose command is late holds its previous one, and the tick counts as *late*), then publish the new
-state. With ``rate == 0`` the emulator runs in lock-step: it steps as soon as every active
-Defender's command for t has arrived (or after ``lockstep_timeout_s`` of wall time), which is as fast
-as the Defenders allow and makes ROS runs comparable with headless ones.
+state. Ticks follow a fixed wall-clock schedule at ``rate``; after a late tick the next one comes at
+least half a period later instead of in a catch-up burst. With ``rate == 0`` the emulator runs in
+lock-step: it steps as soon as every active Defender's command for t has arrived (or after
+``lockstep_timeout_s`` of wall time), which is as fast as the Defenders allow and makes ROS runs
+comparable with headless ones.
 """
 
 from __future__ import annotations
@@ -96,8 +98,10 @@ class EmulatorNode(Node):  # type: ignore[misc]
         self._published_at = 0.0
         self._events = 0
         self._started = False
-        period = 0.001 if rate == 0 else self.world.dt / rate
-        self._timer = self.create_timer(period, self._on_timer)
+        # The timer polls; ticks follow a fixed schedule (see _on_timer).
+        self._period = 0.0 if rate == 0 else self.world.dt / rate
+        self._next_tick = 0.0
+        self._timer = self.create_timer(0.001 if rate == 0 else self._period / 5, self._on_timer)
 
     # ---------------------------------------------------------------- commands
     def _on_command(self, name: str, store: dict[int, Any], message: Any) -> None:
@@ -124,9 +128,17 @@ class EmulatorNode(Node):  # type: ignore[misc]
                 self._started = True
                 self._publish_state()
             return
-        if self.rate == 0 and time.perf_counter() - self._published_at < self._lockstep_timeout:
+        now = time.perf_counter()
+        if self.rate == 0:
+            if now - self._published_at >= self._lockstep_timeout:
+                self._tick()
+            return
+        if now < self._next_tick:
             return
         self._tick()
+        # Ticks on a fixed wall-clock schedule, but never closer than half a period after a late one:
+        # a catch-up burst would leave the Defenders no time to answer (they get at least period/2).
+        self._next_tick = max(self._next_tick + self._period, now + 0.5 * self._period)
 
     def _tick(self) -> None:
         if self.finished:
