@@ -73,7 +73,6 @@ class DefenderBrain:
         self.counters = Counters()
         self._measurement_cov = params.target_ground.measurement_std**2 * np.eye(3)
         self._odometry: deque[Odometry] = deque()
-        self._last_scan_stamp = -math.inf
         self._last_intruder_seen: float | None = None
         self._own_rate = 0.0
         self._nominal_rate = 0.0
@@ -136,7 +135,6 @@ class DefenderBrain:
             if gaps is not None:
                 self.gap_filter.update(gaps)
         self.flocking.observe(scan.stamp, friendlies_rel)
-        self._last_scan_stamp = max(self._last_scan_stamp, scan.stamp)
         self._advance_mission(scan.stamp, True, intruder_measured, pose.position, *self._estimates())
 
     # ------------------------------------------------------------------ tick
@@ -166,8 +164,7 @@ class DefenderBrain:
         return command
 
     def telemetry(self, t: float) -> Telemetry:
-        ground = self.ground.estimate() if self.ground.initialized else None
-        intruder = self.intruder.estimate() if self.intruder.initialized else None
+        ground, intruder = self._estimates()
         gaps = self.gap_filter.gaps if self.gap_filter.initialized else None
         return Telemetry(t, self.mission.phase, ground, intruder, gaps, self.gap_filter.n_neighbours,
                          self._radius, self._own_rate)
