@@ -19,7 +19,6 @@ from numpy.typing import NDArray
 
 from target_protection.analysis.runlog import (
     ABSENT,
-    EST_HEADING,
     EST_Z,
     PHASE_CODE,
     FloatArray,
@@ -246,11 +245,6 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
         "rejected_inputs": log.counters,
         "phases": {key: _phase_metrics(log, key, phase, returning) for key, phase in PHASE_KEYS.items()},
     }
-
-
-def heading_error(log: RunLog, i: int) -> FloatArray:
-    """(K,) wrapped error of Defender i's Target 1 heading estimate (rad), truth in its odom frame."""
-    return _wrap(log.est_ground[:, i, EST_HEADING] - (log.ground_heading + log.odom_from_world[:, i, 3]))
 
 
 def z_error(log: RunLog, i: int, ground: bool = True) -> FloatArray:
