@@ -7,6 +7,7 @@ An instant is *in band* when that average lies in [χ²₀.₀₂₅(M·dof), χ
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
@@ -14,11 +15,26 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from target_protection.analysis.runlog import FloatArray
+from target_protection.analysis.runlog import FloatArray, world_to_odom
+from target_protection.core.brain import DefenderBrain
+from target_protection.core.liekf import nees
 
 NEES_DOF = 6
 NIS_DOF = 3
 SCAN_PERIOD_S = 0.1
+
+
+def consistency_sample(t: float, i: int, brain: DefenderBrain, odom_from_world: FloatArray,
+                       ground_position: FloatArray, heading: float, yaw_rate: float,
+                       speed: float) -> tuple[float, int, float, float]:
+    """Row (t, i, NEES, NIS) of Defender i's Target 1 filter just after an update: the truth (world frame:
+    position m, heading rad, yaw rate rad/s, speed m/s) is taken into the Defender's odom frame
+    ``odom_from_world`` (tx, ty, tz, yaw) as its odometry defines it."""
+    position = world_to_odom(odom_from_world, ground_position)
+    value = nees(brain.ground.estimate(), float(position[0]), float(position[1]), heading + float(odom_from_world[3]),
+                 yaw_rate, speed, float(position[2]))
+    update = brain.last_ground_update
+    return (t, i, value, update.nis if update is not None else math.nan)
 
 
 def chi2_band(runs: int, dof: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -33,8 +49,8 @@ def consistency_summary(samples: Sequence[FloatArray], min_runs: int = 2) -> dic
     ``min_runs`` runs are left out (no average to test)."""
     groups: dict[tuple[int, int], list[tuple[float, float]]] = defaultdict(list)
     for run in samples:
-        for t, defender, nees, nis in np.asarray(run).reshape(-1, 4):
-            groups[(round(t / SCAN_PERIOD_S), int(defender))].append((nees, nis))
+        for t, defender, nees_value, nis_value in np.asarray(run).reshape(-1, 4):
+            groups[(round(t / SCAN_PERIOD_S), int(defender))].append((nees_value, nis_value))
     nees_in = nis_in = instants = 0
     all_nees: list[float] = []
     all_nis: list[float] = []

@@ -56,9 +56,9 @@ from rosbags.rosbag2 import Writer, WriterError
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2.storage_mcap import McapWriter, decompress
 
-from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, world_to_odom
+from target_protection.analysis.consistency import consistency_sample
+from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate
 from target_protection.core.brain import DefenderBrain
-from target_protection.core.liekf import nees
 from target_protection.core.params import DefenderParams
 from target_protection.core.types import Command, Odometry, Phase, SensorScan
 from target_protection.core.validation import ParameterError, from_mapping
@@ -1296,17 +1296,6 @@ def replay_offline(path: str | Path, params: DefenderParams | None = None, *, ma
     return log
 
 
-def _consistency(t: float, i: int, brain: DefenderBrain, log: RunLog, k: int) -> tuple[float, int, float, float]:
-    """NEES of the Target 1 estimate against the truth in the Defender's odom frame, and the NIS (as the runner)."""
-    transform = log.odom_from_world[k, i]
-    position = world_to_odom(transform, log.ground_position[k])
-    value = nees(brain.ground.estimate(), float(position[0]), float(position[1]),
-                 float(log.ground_heading[k]) + float(transform[3]), float(log.ground_yaw_rate[k]),
-                 float(log.ground_speed[k]), float(position[2]))
-    update = brain.last_ground_update
-    return (t, i, value, update.nis if update is not None else math.nan)
-
-
 _Row = tuple[int, float, float, float, float, float, float]
 
 
@@ -1359,7 +1348,10 @@ class _Replay:
         self.radius.append(tele.radius)
         k = self.grid_index.get(self.steps[-1])
         if self.updated and tele.phase is Phase.PHASE1 and k is not None:
-            self.consistency.append(_consistency(t, self.index, brain, self.log, k))
+            log = self.log
+            self.consistency.append(consistency_sample(
+                t, self.index, brain, log.odom_from_world[k, self.index], log.ground_position[k],
+                float(log.ground_heading[k]), float(log.ground_yaw_rate[k]), float(log.ground_speed[k])))
 
     def store(self, grid: IntArray, present: NDArray[np.bool_], max_age_ns: int) -> None:
         """Put the per-step telemetry on the truth grid (latest step at or before each sample)."""

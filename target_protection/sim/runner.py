@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, truncate, world_to_odom
+from target_protection.analysis.consistency import consistency_sample
+from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, truncate
 from target_protection.core.brain import DefenderBrain
-from target_protection.core.liekf import nees
 from target_protection.core.types import Command, Phase
 from target_protection.sim.scenario import Scenario
 from target_protection.sim.world import World, WorldTruth
@@ -66,7 +66,9 @@ def run(
             if command is not None:
                 commands[name] = command
             if updated and brain.phase is Phase.PHASE1:
-                consistency.append(_consistency_row(t, index[name], brain, truth))
+                consistency.append(consistency_sample(
+                    t, index[name], brain, truth.odom_from_world[index[name]], truth.ground_position,
+                    truth.ground_heading, truth.ground_yaw_rate, truth.ground_speed))
         _record(log, k, truth, brains, index, t)
         if on_tick is not None:
             on_tick(world, brains, commands)
@@ -84,19 +86,6 @@ def run(
     log.consistency = np.array(consistency, dtype=float).reshape(-1, 4)
     log.counters = {name: {**brain.counters.counts, **brain.ground.counters.counts} for name, brain in brains.items()}
     return RunResult(log, step_ns)
-
-
-def _consistency_row(t: float, i: int, brain: DefenderBrain, truth: WorldTruth) -> tuple[float, int, float, float]:
-    """NEES of Defender i's Target 1 estimate at time t against the truth in its odom frame, and its NIS."""
-    transform = truth.odom_from_world[i]
-    position = world_to_odom(transform, truth.ground_position)
-    estimate = brain.ground.estimate()
-    value = nees(
-        estimate, float(position[0]), float(position[1]), truth.ground_heading + float(transform[3]),
-        truth.ground_yaw_rate, truth.ground_speed, float(position[2]),
-    )
-    update = brain.last_ground_update
-    return (t, i, value, update.nis if update is not None else math.nan)
 
 
 def _record(log: RunLog, k: int, truth: WorldTruth, brains: dict[str, DefenderBrain], index: dict[str, int],
