@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from target_protection.analysis.runlog import world_to_odom as to_odom
 from target_protection.core.types import Command, SensorScan
 from target_protection.sim.scenario import SIM_DT, load_scenario
 from target_protection.sim.targets import GroundTarget, GroundTargetParams, Intruder, IntruderParams
 from target_protection.sim.vehicles import Vehicle, VehicleParams
-from target_protection.sim.world import World, WorldTruth, to_odom
+from target_protection.sim.world import World, WorldTruth
 
 Commander = Callable[[World], dict[str, Command]]
 

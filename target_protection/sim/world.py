@@ -66,15 +66,6 @@ def stream(seed: int, purpose: Purpose, index: int = 0) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(int(purpose), index)))
 
 
-def to_odom(transform_row: FloatArray, p_world: FloatArray) -> FloatArray:
-    """World points (..., 3) m into odom frames (..., 4) rows (tx, ty, tz, yaw): ``Rz(yaw) p + t``. Broadcasts."""
-    row = np.asarray(transform_row, dtype=float)
-    p = np.asarray(p_world, dtype=float)
-    c, s = np.cos(row[..., 3]), np.sin(row[..., 3])
-    x, y = p[..., 0], p[..., 1]
-    return np.stack((c * x - s * y + row[..., 0], s * x + c * y + row[..., 1], p[..., 2] + row[..., 2]), axis=-1)
-
-
 @dataclass(frozen=True, slots=True)
 class WorldTruth:
     """Ground truth at time ``t`` (s), ``world`` frame, SI.
@@ -83,7 +74,8 @@ class WorldTruth:
     forward speed m/s, yaw rate rad/s, velocity (3,). intruder_*: Target 2 (3,), NaN while absent.
     defender_*: (n, 3) rows in ``Scenario.defender_names`` order, NaN once removed. odom_from_world (n, 4):
     rows (tx, ty, tz, yaw) with ``p_odom = Rz(yaw) p_world + t`` for each Defender's odom frame as its
-    odometry defines it now (see :func:`to_odom`). intercepted_by: the Defender that caught Target 2.
+    odometry defines it now (see :func:`~target_protection.analysis.runlog.world_to_odom`).
+    intercepted_by: the Defender that caught Target 2.
     """
 
     t: float
