@@ -4,7 +4,7 @@ Nothing here imports ROS or reads a clock; time is the world's own fixed-step ti
 """
 
 from target_protection.sim.scenario import Scenario, available_scenarios, load_scenario
-from target_protection.sim.world import BREACHED, NEUTRALIZED, TIMEOUT, World, WorldTruth, to_odom
+from target_protection.sim.world import BREACHED, NEUTRALIZED, TIMEOUT, World, WorldTruth
 
 __all__ = [
     "BREACHED",
@@ -15,5 +15,4 @@ __all__ = [
     "WorldTruth",
     "available_scenarios",
     "load_scenario",
-    "to_odom",
 ]
