@@ -28,7 +28,6 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.context import Context
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -39,6 +38,7 @@ from target_protection.core.validation import ParameterError, dotted_to_nested, 
 from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.messages import Messages, RclpyTypes
+from target_protection.ros.process import spin_and_shut_down, split_ros_args
 
 
 def _ros_value(value: Any) -> Any:
@@ -159,9 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``defender --name d1 [--ros-args --params-file config/defender.yaml ...]``."""
     import argparse
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    ros_args = args[args.index("--ros-args"):] if "--ros-args" in args else []
-    own = args[: len(args) - len(ros_args)]
+    own, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(prog="defender", description="One Defender's node (its own namespace).")
     parser.add_argument("--name", help="Defender name and namespace, e.g. d1")
     parser.add_argument("--dump-params", action="store_true", help="print the default --params-file and exit")
@@ -178,16 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"defender {options.name}: invalid parameter: {error}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_and_shut_down(node, lambda executor: executor.spin())
     return 0
 
 

@@ -27,13 +27,13 @@ from typing import Any
 import numpy as np
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from target_protection.core.types import Command
 from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.messages import Messages, RclpyTypes
+from target_protection.ros.process import spin_and_shut_down, split_ros_args
 from target_protection.sim.scenario import Scenario
 from target_protection.sim.world import World
 
@@ -247,15 +247,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from target_protection.core.validation import ParameterError
     from target_protection.sim.scenario import load_scenario, parse_overrides
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    ros_args = args[args.index("--ros-args"):] if "--ros-args" in args else []
+    own, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(prog="emulator_node", description="The simulated lab on ROS 2.")
     parser.add_argument("--scenario", default="paper")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0: lock-step)")
     parser.add_argument("--stats", help="write per-Defender tick statistics (JSON) here at the end")
     parser.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
-    options = parser.parse_args(args[: len(args) - len(ros_args)])
+    options = parser.parse_args(own)
     try:
         scenario = load_scenario(options.scenario, parse_overrides(options.param))
     except (ParameterError, FileNotFoundError) as error:
@@ -266,18 +265,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     rclpy.init(args=["emulator_node", *ros_args])
     node = EmulatorNode(scenario, options.seed, rate=options.rate)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
-        spin_until_finished(node, executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
+
+    def write_stats() -> None:
         if options.stats:
             Path(options.stats).write_text(json.dumps(node.stats.summary(), indent=2) + "\n")
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+
+    spin_and_shut_down(node, lambda executor: spin_until_finished(node, executor), write_stats)
     return 0
 
 

@@ -1,0 +1,35 @@
+"""What every node executable does around its node: split the command line, spin, shut down cleanly."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+
+def split_ros_args(argv: Sequence[str] | None) -> tuple[list[str], list[str]]:
+    """(own arguments, ``--ros-args …`` tail) of ``argv`` (default: ``sys.argv[1:]``)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    ros_args = args[args.index("--ros-args"):] if "--ros-args" in args else []
+    return args[: len(args) - len(ros_args)], ros_args
+
+
+def spin_and_shut_down(node: Node, spin: Callable[[SingleThreadedExecutor], None],
+                       finish: Callable[[], None] | None = None) -> None:
+    """Spin ``node`` in its own executor until ``spin`` returns, Ctrl-C or an external shutdown; then
+    run ``finish`` (if given) and release the node, the executor and the default context."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        spin(executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if finish is not None:
+            finish()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
