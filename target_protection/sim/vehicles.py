@@ -102,23 +102,8 @@ class Vehicle:
         ax = kp * (px - self.x) + kd * (fx - self.vx)
         ay = kp * (py - self.y) + kd * (fy - self.vy)
         az = kp * (pz - self.z) + kd * (fz - self.vz)
-        a2 = ax * ax + ay * ay + az * az
-        amax = self._amax
-        if a2 > amax * amax:
-            scale = amax / math.sqrt(a2)
-            ax *= scale
-            ay *= scale
-            az *= scale
-        vx = self.vx + ax * dt
-        vy = self.vy + ay * dt
-        vz = self.vz + az * dt
-        v2 = vx * vx + vy * vy + vz * vz
-        vmax = self._vmax
-        if v2 > vmax * vmax:
-            scale = vmax / math.sqrt(v2)
-            vx *= scale
-            vy *= scale
-            vz *= scale
+        ax, ay, az = _limit_norm(ax, ay, az, self._amax)
+        vx, vy, vz = _limit_norm(self.vx + ax * dt, self.vy + ay * dt, self.vz + az * dt, self._vmax)
         z = self.z + vz * dt
         if z < 0.0:  # the floor: landing stops vertical motion
             z = 0.0
@@ -127,3 +112,12 @@ class Vehicle:
         self.y += vy * dt
         self.z = z
         self.vx, self.vy, self.vz = vx, vy, vz
+
+
+def _limit_norm(x: float, y: float, z: float, limit: float) -> tuple[float, float, float]:
+    """The vector scaled down to Euclidean norm ``limit`` if it is longer (plain floats: per-tick path)."""
+    n2 = x * x + y * y + z * z
+    if n2 <= limit * limit:
+        return x, y, z
+    scale = limit / math.sqrt(n2)
+    return x * scale, y * scale, z * scale
