@@ -35,9 +35,6 @@ def _load(args: argparse.Namespace) -> Any:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from target_protection.analysis.figures import write_figures
-    from target_protection.analysis.metrics import compute_metrics
-    from target_protection.analysis.summary import format_run_summary
     from target_protection.sim.runner import run
 
     scenario = _load(args)
@@ -50,13 +47,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         result = record_run(out / "bag", scenario, args.seed)
     else:
         result = run(scenario, args.seed)
-    metrics = compute_metrics(result.log)
-    _write_json(out / "metrics.json", metrics)
-    if not args.no_figures:
-        write_figures(result.log, out / "figures")
-    print(format_run_summary(metrics))
-    print(f"wrote {out / 'metrics.json'}" + ("" if args.no_figures else f" and {out / 'figures'}/"))
-    return 0
+    return _report(result.log, out, args.no_figures)
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
@@ -124,9 +115,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_swarm(args: argparse.Namespace) -> int:
-    from target_protection.analysis.figures import write_figures
-    from target_protection.analysis.metrics import compute_metrics
-    from target_protection.analysis.summary import format_run_summary
     from target_protection.io.bag import read_log
     from target_protection.ros.swarm import run_swarm
 
@@ -138,15 +126,8 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         raise UsageError(f"{out / 'bag'} exists: choose a new --out")
     record = run_swarm(args.scenario, args.param, scenario, args.seed, out, args.rate, args.wall_timeout)
     _write_json(out / "launch.json", record)
-    log = read_log(out / "bag")
-    metrics = compute_metrics(log)
-    metrics["ros"] = {key: record.get(key) for key in ("rate", "pids", "tick_stats", "wall_time_s", "messages")}
-    _write_json(out / "metrics.json", metrics)
-    if not args.no_figures:
-        write_figures(log, out / "figures")
-    print(format_run_summary(metrics))
-    print(f"wrote {out / 'bag'}, {out / 'metrics.json'}")
-    return 0
+    ros = {key: record.get(key) for key in ("rate", "pids", "tick_stats", "wall_time_s", "messages")}
+    return _report(read_log(out / "bag"), out, args.no_figures, {"ros": ros})
 
 
 def build_parser() -> argparse.ArgumentParser:
