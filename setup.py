@@ -18,7 +18,9 @@ setup(
     ],
     # ROS 2 (rclpy, message packages) is deliberately absent: on a ROS machine it comes from apt;
     # here requirements-ros.txt brings the PyPI wheels.
-    install_requires=["numpy>=1.24", "scipy>=1.10", "matplotlib>=3.7", "PyYAML>=6", "rosbags>=0.10", "tqdm>=4.60"],
+    # mcap: the MCAP reference reader verifies our bags (truncation, CRCs) in io/bag.py.
+    install_requires=["numpy>=1.24", "scipy>=1.10", "matplotlib>=3.7", "PyYAML>=6", "rosbags>=0.10", "mcap>=1.2",
+                      "tqdm>=4.60"],
     python_requires=">=3.10",
     zip_safe=True,
     maintainer="target_protection developers",

@@ -516,6 +516,70 @@ def test_bit_flips_in_the_mcap_raise_bag_error(tiny: Path, tmp_path: Path) -> No
             read_log(bag)
 
 
+def _rewrite(source: Path, target: Path, **options: Any) -> Path:
+    """The bag with its MCAP rewritten, record for record, by the MCAP reference writer."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer as McapReferenceWriter
+
+    bag = _copy(source, target)
+    mcap_path = _mcap(bag)
+    with mcap_path.open("rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None
+        messages = list(reader.iter_messages(log_time_order=False))
+        metadata = list(reader.iter_metadata())
+    with mcap_path.open("wb") as stream:
+        writer = McapReferenceWriter(stream, enable_data_crcs=True, **options)
+        writer.start(profile="ros2")
+        schemas = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channels = {cid: writer.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata)
+                    for cid, c in summary.channels.items()}
+        for _, channel, message in messages:
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        for record in metadata:
+            writer.add_metadata(record.name, record.metadata)
+        writer.finish()  # type: ignore[no-untyped-call]
+    return bag
+
+
+@pytest.mark.parametrize("options", [{"use_chunking": False}, {"compression": "lz4"}, {"compression": ""}],
+                         ids=["unchunked", "lz4", "uncompressed"])
+def test_mcaps_of_the_reference_writer_read_the_same(tiny: Path, tmp_path: Path, options: dict[str, Any]) -> None:
+    """The reader does not depend on rosbags' layout: the same records as another writer lays them
+    out (no chunks, other compressions, its own CRCs) give the same log and inputs."""
+    from mcap.writer import CompressionType
+
+    if "compression" in options:
+        options = {"compression": CompressionType.LZ4 if options["compression"] else CompressionType.NONE}
+    bag = _rewrite(tiny, tmp_path / "bag", **options)
+    assert _mcap(bag).read_bytes() != _mcap(tiny).read_bytes()
+    want, got = read_log(tiny), read_log(bag)
+    for name in ("t", "ground_position", "est_ground", "est_intruder", "gaps", "phase", "defender_position"):
+        assert np.array_equal(getattr(got, name), getattr(want, name), equal_nan=True), name
+    assert (got.transitions, got.events, got.outcome) == (want.transitions, want.events, want.outcome)
+    assert [[type(i).__name__ for i in s] for s in read_inputs(bag).values()] == [
+        [type(i).__name__ for i in s] for s in read_inputs(tiny).values()]
+
+
+def test_an_mcap_without_summary_reads_the_same_and_trailing_bytes_are_refused(tiny: Path, tmp_path: Path) -> None:
+    """The data section alone carries everything (its CRC covers it): an MCAP whose writer left out
+    the summary reads the same. Bytes after the closing magic are refused."""
+    import struct
+
+    data = _mcap(tiny).read_bytes()
+    (summary_start,) = struct.unpack_from("<Q", data, len(data) - 8 - 20)
+    bare = _copy(tiny, tmp_path / "bare")
+    footer = struct.pack("<BQQQI", 0x02, 20, 0, 0, 0)
+    _mcap(bare).write_bytes(data[:summary_start] + footer + data[:8])
+    want, got = read_log(tiny), read_log(bare)
+    assert np.array_equal(got.est_ground, want.est_ground, equal_nan=True) and got.transitions == want.transitions
+    trailing = _copy(tiny, tmp_path / "trailing")
+    _mcap(trailing).write_bytes(data + b"\x00")
+    with pytest.raises(BagError, match="after its closing magic"):
+        read_log(trailing)
+
+
 def _edit_metadata(bag: Path, edit: Callable[[Any], object]) -> None:
     path = bag / "metadata.yaml"
     document = yaml.safe_load(path.read_text())

@@ -92,7 +92,8 @@ def test_bad_inputs_are_counted_not_used() -> None:
     brain.on_odometry(Odometry(1.01, np.array([np.nan, 0, 0]), eye, np.zeros(3)))
     brain.on_scan(SensorScan(1.0, np.array([np.inf, 0.0, 0.0]), None, np.zeros((0, 3))))
     brain.on_scan(SensorScan(5.0, np.array([1.0, 0.0, 0.0]), None, np.zeros((0, 3))))  # from the future
-    brain.on_scan(SensorScan(1.0, np.array([1.0, 0.0, -0.5]), None, np.array([[np.nan, 0.0, 0.0]])))
+    # a scan of its own stamp (1.0 was the first scan's: a repeat would be refused as a duplicate)
+    brain.on_scan(SensorScan(1.0005, np.array([1.0, 0.0, -0.5]), None, np.array([[np.nan, 0.0, 0.0]])))
     assert brain.counters["odometry_out_of_order"] == 1
     assert brain.counters["odometry_non_finite"] == 1
     assert brain.counters["target_ground_non_finite"] == 1

@@ -236,6 +236,71 @@ def test_predict_matches_dense_reference() -> None:
     assert_same_estimate(liekf.estimate(), after, tol=0.0)
 
 
+
+@pytest.mark.parametrize("coupled", [True, False])
+def test_one_step_over_an_interval_equals_the_composed_ticks(coupled: bool) -> None:
+    """What the lazy covariance rests on (A constant between updates): Φ(nΔt) = Φ(Δt)ⁿ, and one step
+    Φ(nΔt) P₀ Φ(nΔt)ᵀ + Q_d(nΔt) equals n composed Δt steps, to 1e-12 (n up to 50 ticks)."""
+    rng = np.random.default_rng(21)
+    for _ in range(25):
+        dt, n = 0.01, int(rng.integers(2, 51))
+        omega, speed = float(rng.uniform(-2.5, 2.5)), float(rng.uniform(0.0, 0.5))
+        q = rng.uniform(0.005, 0.5, 6) ** 2
+        L = rng.normal(size=(6, 6))
+        P0 = 0.01 * (L @ L.T) + 1e-4 * np.eye(6)
+        Phi, Qd = discretize(dt, omega, speed, q, coupled)
+        P, Phi_n = P0.copy(), np.eye(6)
+        for _ in range(n):
+            P = Phi @ P @ Phi.T + Qd
+            Phi_n = Phi @ Phi_n
+        Phi_total, Q_total = discretize(n * dt, omega, speed, q, coupled)
+        np.testing.assert_allclose(Phi_total, Phi_n, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Phi_total @ P0 @ Phi_total.T + Q_total, P, rtol=0, atol=1e-12 * np.abs(P).max())
+
+
+def test_lazy_covariance_equals_propagation_at_every_tick() -> None:
+    """A filter whose covariance is read at every tick (propagated tick by tick) and one read only after
+    its updates (one step per interval) stay the same filter, through stops (held model), restarts
+    and late measurements: estimates after every update agree to 1e-10."""
+    rng = np.random.default_rng(22)
+    truth = unicycle_truth(rng, 40.0)
+    eager, lazy = TargetLIEKF(PARAMS), TargetLIEKF(PARAMS)
+    fixes = {k: truth[k, [1, 2, 6]] + rng.normal(0.0, SIGMA, 3) for k in range(0, len(truth), 10)}
+    delays = {k: int(rng.integers(0, 30)) if rng.random() < 0.3 else 0 for k in fixes}  # up to 0.3 s late
+    arrivals: dict[int, list[int]] = {}
+    for k, delay in delays.items():
+        arrivals.setdefault(k + delay, []).append(k)
+    held = late = 0
+    for k, row in enumerate(truth):
+        for liekf in (eager, lazy):
+            liekf.predict(row[0])
+        eager.estimate()
+        for captured in arrivals.get(k, []):
+            results = [liekf.update(truth[captured, 0], fixes[captured], N_ISO) for liekf in (eager, lazy)]
+            assert results[0].accepted == results[1].accepted
+            assert results[0].nis == pytest.approx(results[1].nis, rel=1e-9, nan_ok=True)
+            assert_same_estimate(lazy.estimate(), eager.estimate(), tol=1e-10)
+            held += lazy.estimate().stopped
+            late += captured < k
+        # The mean-only view between updates (the lazy filter's covariance is not touched here).
+        mean, reference = lazy.mean(), eager.estimate()
+        assert mean.stamp == reference.stamp and mean.stopped == reference.stopped
+        np.testing.assert_allclose(mean.position, reference.position, rtol=0, atol=1e-10)
+        np.testing.assert_allclose((mean.heading, mean.yaw_rate, mean.speed),
+                                   (reference.heading, reference.yaw_rate, reference.speed), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(mean.velocity_xy, reference.velocity_xy, rtol=0, atol=1e-10)
+    assert held > 10 and late > 50  # the run exercises the held model and the re-application of history
+    assert eager.counters.counts == lazy.counters.counts
+    lazy.predict(lazy.time + 0.37)
+    eager.predict(eager.time + 0.37)
+    assert_same_estimate(lazy.estimate(), eager.estimate(), tol=1e-10)  # a read between updates
+    mean, estimate = lazy.mean(), lazy.estimate()
+    np.testing.assert_array_equal(mean.position, estimate.position)
+    assert (mean.stamp, mean.heading, mean.yaw_rate, mean.speed, mean.stopped) == (
+        estimate.stamp, estimate.heading, estimate.yaw_rate, estimate.speed, estimate.stopped)
+    np.testing.assert_array_equal(mean.velocity_xy, estimate.velocity_xy)
+
+
 def test_update_matches_dense_reference() -> None:
     """Joseph-form update with S = H P Hᵀ + T N Tᵀ and X̂ ← X̂ exp(δ^), all with dense matrices."""
     liekf, _ = moving_filter()

@@ -31,7 +31,7 @@ import numpy as np
 
 from target_protection.core.encirclement import encircle
 from target_protection.core.flocking import Flocking
-from target_protection.core.liekf import TargetLIEKF, UpdateResult
+from target_protection.core.liekf import TargetLIEKF, TargetMean, UpdateResult
 from target_protection.core.mission import MissionInputs, PhaseManager
 from target_protection.core.params import DefenderParams
 from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps, own_angular_rate
@@ -40,9 +40,17 @@ from target_protection.core.validation import ParameterError
 
 RUNTIME_SECTIONS = ("encirclement", "neutralization")  # parameter sections changeable while running
 _ODOMETRY_HISTORY_S = 1.0  # odometry kept to place delayed scans at their capture pose
+INPUT_BOUND = 1e6
+"""m, m/s: odometry positions and velocities and relative points beyond this are refused as implausible
+(and their products would overflow the filters' arithmetic long before float's range ends)."""
+ROTATION_TOLERANCE = 1e-4
+"""Odometry rotations must be orthonormal and right-handed to this (a quaternion's rounding is ~1e-16)."""
+MAX_ODOMETRY_GAP_S = 1.0
+"""s: an odometry stamp this far past the last accepted one is refused until a second sample confirms it."""
 _SPREAD_ABOVE_M = 0.15  # m above the start: from here TAKEOFF already spreads on the circle
 _ENCIRCLED = {Phase.TAKEOFF: "ground", Phase.PHASE1: "ground", Phase.PHASE2: "intruder",
               Phase.NEUTRALIZATION: "intruder", Phase.DONE: "intruder"}
+_COLLAPSING = frozenset((Phase.NEUTRALIZATION, Phase.DONE))
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,23 +90,55 @@ class DefenderBrain:
         self._collapse_radius: float | None = None
         self._last_command: Command | None = None
         self.last_ground_update: UpdateResult | None = None
+        self._pending_jump: float | None = None  # stamp of an odometry sample refused as a time jump
+        self._scan_stamps: deque[float] = deque()  # capture stamps of the scans processed, in arrival order
 
     # ------------------------------------------------------------------ inputs
-    def on_odometry(self, odometry: Odometry) -> None:
-        """Own pose in own ``odom`` frame (100 Hz). Non-finite or out-of-order samples are refused."""
-        # One sum propagates any NaN or inf: cheaper than three element-wise checks at 100 Hz.
-        total = float(odometry.position.sum() + odometry.rotation.sum() + odometry.velocity.sum())
-        if not (math.isfinite(odometry.stamp) and math.isfinite(total)):
-            self.counters.add("odometry_non_finite")
-            return
-        if self._odometry and odometry.stamp < self._odometry[-1].stamp:
-            self.counters.add("odometry_out_of_order")
-            return
+    def on_odometry(self, odometry: Odometry) -> bool:
+        """Own pose in own ``odom`` frame (100 Hz). Refused and counted by reason: a NaN or inf
+        (``odometry_non_finite``); a position or velocity entry beyond :data:`INPUT_BOUND`
+        (``odometry_out_of_range``); a rotation that is not one (``odometry_not_rotation``); a stamp
+        before or at the last accepted one (``odometry_out_of_order``, ``odometry_duplicate_stamp``);
+        a stamp more than :data:`MAX_ODOMETRY_GAP_S` after it (``odometry_time_jump``, a spoofed or
+        corrupt stamp would otherwise lock out every later sample), unless the sample just before
+        was refused for the same jump and this one follows it: the source really resumed later.
+        True if accepted (a driver steps the brain at the stamps of accepted samples only).
+        """
+        stamp = odometry.stamp
+        (a, b, c), (d, e, f), (g, h, i) = odometry.rotation.tolist()
+        x, y, z = odometry.position.tolist()
+        u, v, w = odometry.velocity.tolist()
+        # Plain floats: cheaper at 100 Hz than numpy reductions. One sum propagates any NaN or inf.
+        if not math.isfinite(stamp + a + b + c + d + e + f + g + h + i + x + y + z + u + v + w) or max(
+                abs(x), abs(y), abs(z), abs(u), abs(v), abs(w)) > INPUT_BOUND:
+            finite = all(math.isfinite(q) for q in (stamp, a, b, c, d, e, f, g, h, i, x, y, z, u, v, w))
+            self.counters.add("odometry_non_finite" if not finite else "odometry_out_of_range")
+            return False
+        tol = ROTATION_TOLERANCE
+        # Rows 0 and 1 orthonormal and row 2 their cross product: exactly the proper rotations.
+        if (abs(a * a + b * b + c * c - 1.0) > tol or abs(d * d + e * e + f * f - 1.0) > tol
+                or abs(a * d + b * e + c * f) > tol or abs(b * f - c * e - g) > tol
+                or abs(c * d - a * f - h) > tol or abs(a * e - b * d - i) > tol):
+            self.counters.add("odometry_not_rotation")
+            return False
+        history = self._odometry
+        if history:
+            last = history[-1].stamp
+            if stamp <= last:
+                self.counters.add("odometry_out_of_order" if stamp < last else "odometry_duplicate_stamp")
+                return False
+            if stamp - last > MAX_ODOMETRY_GAP_S:
+                pending, self._pending_jump = self._pending_jump, stamp
+                if pending is None or not 0.0 < stamp - pending <= MAX_ODOMETRY_GAP_S:
+                    self.counters.add("odometry_time_jump")
+                    return False
+        self._pending_jump = None
         if self._start_height is None:
-            self._start_height = float(odometry.position[2])
-        self._odometry.append(odometry)
-        while self._odometry[0].stamp < odometry.stamp - _ODOMETRY_HISTORY_S:
-            self._odometry.popleft()
+            self._start_height = z
+        history.append(odometry)
+        while history[0].stamp < stamp - _ODOMETRY_HISTORY_S:
+            history.popleft()
+        return True
 
     def on_scan(self, scan: SensorScan) -> None:
         """One relative scan (10 Hz), processed at its capture stamp."""
@@ -110,7 +150,7 @@ class DefenderBrain:
         ground_rel = self._rotate_point(scan.target_ground, R, "target_ground")
         intruder_rel = self._rotate_point(scan.intruder, R, "intruder")
         friendlies_rel = self._rotate_friendlies(scan.friendlies, R)
-        N = R @ self._measurement_cov @ R.T
+        N = R.dot(self._measurement_cov).dot(R.T)  # ndarray.dot: ~3× cheaper than @ on 3×3
 
         # A scan newer than the filters' last tick moves them forward to its stamp first; an older one
         # is placed in their history by the filters themselves.
@@ -149,7 +189,9 @@ class DefenderBrain:
         self.intruder.predict(t)
         ground, intruder = self._estimates()
         if self.gap_filter.initialized:
-            centre = ground if _ENCIRCLED.get(self.mission.phase) == "ground" else intruder
+            centre_filter = self.ground if _ENCIRCLED.get(self.mission.phase) == "ground" else self.intruder
+            # own_angular_rate takes a TargetEstimate: this one filter's covariance is brought up to date.
+            centre = centre_filter.estimate() if centre_filter.initialized else None
             own_rate = own_angular_rate(own, centre, self._own_rate, self.params.phase_filter.min_radius)
             self.gap_filter.predict(dt, own_rate, self._nominal_rate)
         self._advance_mission(t, False, None, own.position, ground, intruder)
@@ -164,7 +206,10 @@ class DefenderBrain:
         return command
 
     def telemetry(self, t: float) -> Telemetry:
-        ground, intruder = self._estimates()
+        """The state at ``t`` with both filters' covariances (brought up to date: see
+        :meth:`TargetLIEKF.estimate`); a recorder that needs only the means reads ``mean()``."""
+        ground = self.ground.estimate() if self.ground.initialized else None
+        intruder = self.intruder.estimate() if self.intruder.initialized else None
         gaps = self.gap_filter.gaps if self.gap_filter.initialized else None
         return Telemetry(t, self.mission.phase, ground, intruder, gaps, self.gap_filter.n_neighbours,
                          self._radius, self._own_rate)
@@ -172,6 +217,11 @@ class DefenderBrain:
     @property
     def phase(self) -> Phase:
         return self.mission.phase
+
+    @property
+    def radius(self) -> float:
+        """The last commanded encirclement radius, m (NaN outside encirclement)."""
+        return self._radius
 
     def reconfigure(self, params: DefenderParams) -> None:
         """Apply new parameters at runtime. Only the controller's sections (``RUNTIME_SECTIONS``) may
@@ -187,46 +237,68 @@ class DefenderBrain:
 
     # ------------------------------------------------------------------ internals
     def _pose_at(self, stamp: float) -> Odometry | None:
-        """The odometry sample at or just before a scan's capture stamp."""
+        """The odometry sample at or just before a scan's capture stamp; None (counted) for a stamp
+        that is not finite, ahead of the latest odometry, older than the odometry kept, or that of a
+        scan already processed (a repeated scan would count its information twice)."""
         if not math.isfinite(stamp):
             self.counters.add("scan_non_finite_stamp")
             return None
-        if not self._odometry:
+        history = self._odometry
+        if not history:
             self.counters.add("scan_without_odometry")
             return None
-        if stamp > self._odometry[-1].stamp + self.params.target_ground.future_tolerance_s:
+        if stamp > history[-1].stamp + self.params.target_ground.future_tolerance_s:
             self.counters.add("scan_from_future")
             return None
-        for sample in reversed(self._odometry):
+        for sample in reversed(history):
             if sample.stamp <= stamp + 1e-9:
-                return sample
-        self.counters.add("scan_too_old")
-        return None
+                break
+        else:
+            self.counters.add("scan_too_old")
+            return None
+        seen = self._scan_stamps
+        while seen and seen[0] < history[0].stamp:  # older scans are refused as too old anyway
+            seen.popleft()
+        if stamp in seen:
+            self.counters.add("scan_duplicate_stamp")
+            return None
+        seen.append(stamp)
+        return sample
 
     def _rotate_point(self, point: Vector | None, R: Vector, name: str) -> Vector | None:
+        """``R point`` (body → odom orientation), or None (counted) for a NaN, inf or an entry
+        beyond :data:`INPUT_BOUND`."""
         if point is None:
             return None
-        if not np.isfinite(point).all():
-            self.counters.add(f"{name}_non_finite")
+        x, y, z = point.tolist()
+        if not math.isfinite(x + y + z) or max(abs(x), abs(y), abs(z)) > INPUT_BOUND:
+            finite = math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+            self.counters.add(f"{name}_non_finite" if not finite else f"{name}_out_of_range")
             return None
         return R @ point
 
     def _rotate_friendlies(self, friendlies: Vector, R: Vector) -> Vector:
+        """The friendlies (k, 3) turned to odom orientation, without those with a NaN, inf or an
+        entry beyond :data:`INPUT_BOUND` (each counted)."""
         points = np.asarray(friendlies, dtype=float).reshape(-1, 3)
-        finite = np.isfinite(points).all(axis=1)
-        if not finite.all():
-            self.counters.add("friendly_non_finite", int((~finite).sum()))
-            points = points[finite]
+        good = np.abs(points).max(axis=1) <= INPUT_BOUND  # False for NaN
+        if not good.all():
+            finite = np.isfinite(points).all(axis=1)
+            for reason, refused in (("friendly_non_finite", ~finite), ("friendly_out_of_range", finite & ~good)):
+                if refused.any():
+                    self.counters.add(reason, int(refused.sum()))
+            points = points[good]
         return points @ R.T
 
-    def _estimates(self) -> tuple[TargetEstimate | None, TargetEstimate | None]:
-        """Current (Target 1, Target 2) estimates; None for a filter that has not started."""
-        ground = self.ground.estimate() if self.ground.initialized else None
-        intruder = self.intruder.estimate() if self.intruder.initialized else None
+    def _estimates(self) -> tuple[TargetMean | None, TargetMean | None]:
+        """Current (Target 1, Target 2) means (no covariance: control never reads it); None for a filter
+        that has not started."""
+        ground = self.ground.mean() if self.ground.initialized else None
+        intruder = self.intruder.mean() if self.intruder.initialized else None
         return ground, intruder
 
     def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector,
-                         ground: TargetEstimate | None, intruder: TargetEstimate | None) -> None:
+                         ground: TargetMean | None, intruder: TargetMean | None) -> None:
         before = self.mission.phase
         if intruder is not None and (
             self._last_intruder_seen is None
@@ -263,13 +335,13 @@ class DefenderBrain:
                                               own_position[1] - intruder.position[1]))
             self._collapse_radius = max(start, self.params.neutralization.r_stop)
 
-    def _hover_height(self, ground: TargetEstimate | None) -> float | None:
+    def _hover_height(self, ground: TargetMean | None) -> float | None:
         if ground is None:
             return None
         return float(ground.position[2]) + self.params.encirclement.height_over_ground
 
-    def _command(self, t: float, own: Odometry, ground: TargetEstimate | None,
-                 intruder: TargetEstimate | None) -> Command | None:
+    def _command(self, t: float, own: Odometry, ground: TargetMean | None,
+                 intruder: TargetMean | None) -> Command | None:
         phase = self.mission.phase
         self._radius = math.nan
         if phase is Phase.TAKEOFF:
@@ -295,14 +367,14 @@ class DefenderBrain:
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
             flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)
             return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity)
-        around_ground = phase in (Phase.TAKEOFF, Phase.PHASE1)
+        around_ground = _ENCIRCLED.get(phase) == "ground"
         centre = ground if around_ground else intruder
         if centre is None:
             return None
         enc = self.params.encirclement
         height = enc.height_over_ground if around_ground else enc.height_over_intruder
         radius = None
-        if phase in (Phase.NEUTRALIZATION, Phase.DONE) and self._collapse_radius is not None:
+        if phase in _COLLAPSING and self._collapse_radius is not None:
             self._collapse_radius = max(
                 self.params.neutralization.r_stop,
                 self._collapse_radius - self.params.neutralization.shrink_rate * self.params.dt,
@@ -321,6 +393,7 @@ class DefenderBrain:
             n_defenders=self.gap_filter.n_neighbours + 1 if gaps is not None else None,
             gap_guard=self.params.phase_filter.gap_guard,
             reference_phase=self._reference_phase,
+            push=self.flocking.separation(enc.separation),  # scale (swarm-N): safety margin to neighbours
         )
         self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
         self._reference_phase = result.reference_phase

@@ -6,11 +6,15 @@ Error state (true minus estimate, body frame of the estimate):
 ξ = [log(X̂⁻¹X)^∨; ω − ω̂; v − v̂; z_g − ẑ_g], corrected by X̂ ← X̂ exp(δ_{0:3}^), the rest additive.
 
 Discretization (exact for the constant A between two updates):
-* mean: the exact SE(2) exponential of the body twist (v̂ dt, 0, ω̂ dt);
+* mean: the exact SE(2) exponential of the body twist (v̂ dt, 0, ω̂ dt), at every predict;
 * Φ = exp(A dt) and Q_d = ∫₀^dt exp(Aτ) Q_c exp(Aτ)ᵀ dτ (the Van Loan integral) both in closed form,
   entries dt^k g(ω̂ dt) with Taylor series where the closed forms cancel (see :func:`discretize`);
   Q_c = diag(process_std²): x, y in m²/s, θ in rad²/s, ω in rad²/s³, v in m²/s³, z_g in m²/s;
   Q_d then carries the units of ξ's entries squared (m², rad², rad²/s², m²/s², m²).
+* The covariance is propagated lazily: only when it is read (an update, :meth:`TargetLIEKF.estimate`),
+  in one step from the time it was last brought up to date. A (ω̂, v̂ and the held flag) changes only
+  at updates, so one step Φ(Σdt) equals the composition of the per-tick steps (to ~1e-15) and the
+  100 Hz ticks cost only the mean; :meth:`TargetLIEKF.mean` is the covariance-free view for them.
 
 Measurement: a virtual global position y = R_i m + p_i (m, ``odom``) with covariance N = R_i N_r R_iᵀ;
 innovation z = [R̂ᵀ(y_xy − p̂); y_z − ẑ_g], H = rows (0, 1, 5) of I₆, S = H P Hᵀ + T N Tᵀ with
@@ -55,6 +59,33 @@ from target_protection.core.types import Counters, TargetEstimate, Vector
 _MEAS = [0, 1, 5]  # H: rows x, y, z_g of I₆
 _EYE6 = np.eye(6)
 _H = _EYE6[_MEAS]
+# G = [I − KH | K] = _JOSEPH_LEFT − K _JOSEPH_RIGHT (see TargetLIEKF._correct).
+_JOSEPH_LEFT = np.hstack((_EYE6, np.zeros((6, 3))))
+_JOSEPH_RIGHT = np.hstack((_H, -np.eye(3)))
+
+
+class TargetMean(NamedTuple):
+    """A filter's mean at ``stamp`` (s) without its covariance, in the Defender's ``odom`` frame.
+
+    position (3,) m = (x, y, z_g), read-only; heading rad; yaw_rate rad/s; speed m/s (forward);
+    stopped: held (ZUPT, or heading not yet resolved). The fields mean what
+    :class:`~target_protection.core.types.TargetEstimate`'s do.
+    """
+
+    stamp: float
+    position: Vector
+    heading: float
+    yaw_rate: float
+    speed: float
+    stopped: bool
+
+    @property
+    def velocity_xy(self) -> Vector:
+        """Horizontal velocity in ``odom`` (m/s); zero when judged stopped."""
+        if self.stopped:
+            return np.zeros(2)
+        speed = self.speed
+        return np.array((speed * math.cos(self.heading), speed * math.sin(self.heading)))
 
 
 class UpdateResult(NamedTuple):
@@ -123,11 +154,10 @@ _G_F44 = (0.05, -0.005952380952380952, 0.00034722222222222224, -1.27765752765752
           -6.52902157732625e-26)
 
 
-def _horner(coefficients: tuple[float, ...], x: float) -> float:
-    total = 0.0
-    for coefficient in reversed(coefficients):
-        total = total * x + coefficient
-    return total
+# The seven series as rows (F3, F4, TF3, TF4, F33, F34, F44), and the powers of θ² they multiply: one
+# matrix-vector product evaluates them all (3× cheaper than seven Python Horner loops, same accuracy).
+_G_SERIES = np.array((_G_F3, _G_F4, _G_TF3, _G_TF4, _G_F33, _G_F34, _G_F44))
+_G_POWERS = np.arange(_G_SERIES.shape[1], dtype=float)
 
 
 def _sinc(x: float) -> float:
@@ -154,13 +184,8 @@ def discretize(dt: float, omega: float, speed: float, q: Vector, coupled: bool =
     g_cc = 0.5 + 0.5 * _sinc(2.0 * th)  # ∫cos²/T
     g_sc = 0.5 * th * _sinc(th) ** 2  # ∫sin cos/T
     if abs(th) < _SERIES_LIMIT:
-        g_f3 = th * _horner(_G_F3, t2)
-        g_f4 = _horner(_G_F4, t2)
-        g_tf3 = th * _horner(_G_TF3, t2)
-        g_tf4 = _horner(_G_TF4, t2)
-        g_f33 = _horner(_G_F33, t2)
-        g_f34 = th * _horner(_G_F34, t2)
-        g_f44 = _horner(_G_F44, t2)
+        s_f3, g_f4, s_tf3, g_tf4, g_f33, s_f34, g_f44 = _G_SERIES.dot(t2**_G_POWERS).tolist()
+        g_f3, g_tf3, g_f34 = th * s_f3, th * s_tf3, th * s_f34
     else:
         g_f3 = (0.5 * t2 + c - 1.0) / (t2 * th)
         g_f4 = (th - s) / (t2 * th)
@@ -247,7 +272,8 @@ class TargetLIEKF:
     """Left-invariant EKF of one target in the Defender's ``odom`` frame (module docstring).
 
     Call :meth:`predict` at the control rate and :meth:`update` with each virtual measurement;
-    read :meth:`estimate`. Times are stamps in seconds; nothing here reads a clock.
+    read :meth:`estimate`, or :meth:`mean` where the covariance is not needed (it then stays
+    unpropagated until the next read or update). Times are stamps in seconds; nothing here reads a clock.
     """
 
     def __init__(self, params: TargetFilterParams) -> None:
@@ -269,7 +295,9 @@ class TargetLIEKF:
         self._cache: dict[int, tuple[Vector, Vector]] = {}
         self._cache_key: tuple[float, float, bool] | None = None
         self._tmp = np.empty((6, 6))
-        self._P = np.zeros((6, 6))
+        self._tmp69 = np.empty((6, 9))
+        self._joseph_block = np.zeros((9, 9))  # blockdiag(P, R) of the Joseph update
+        self._P = np.zeros((6, 6))  # the covariance at self._P_time (s), <= self._time
         self.reset()
 
     # ----------------------------------------------------------------------------------------- API
@@ -287,7 +315,7 @@ class TargetLIEKF:
     def reset(self) -> None:
         """Forget the track and its history (the counters are kept)."""
         self._initialized = False
-        self._time = -math.inf
+        self._time = self._P_time = -math.inf
         self._x = self._y = self._theta = self._omega = self._speed = self._z = 0.0
         self._P[...] = np.diag(self._P0)
         self._stopped = True
@@ -297,14 +325,16 @@ class TargetLIEKF:
         self._history: list[_Entry] = []
         self._base: _Snapshot | None = None
         self._estimate: TargetEstimate | None = None
+        self._mean: TargetMean | None = None
 
     def predict(self, t: float) -> None:
-        """Propagate mean and covariance to time ``t`` (s); a ``t`` not after :attr:`time` is a no-op."""
+        """Propagate the mean to time ``t`` (s), the covariance when next read (module docstring); a
+        ``t`` not after :attr:`time` is a no-op."""
         if not t > self._time:
             return
         if self._initialized:
-            self._propagate(t - self._time)
-            self._estimate = None
+            self._advance_mean(t - self._time)
+            self._estimate = self._mean = None
         self._time = t
 
     def update(self, stamp: float, y: Vector, N: Vector) -> UpdateResult:
@@ -337,7 +367,9 @@ class TargetLIEKF:
         if stamp < self._base.time:
             return self._reject("before_init")
         history = self._history
-        index = bisect.bisect_right([entry.stamp for entry in history], stamp)
+        index = len(history)
+        if index and stamp < history[-1].stamp:
+            index = bisect.bisect_right([entry.stamp for entry in history], stamp)
         if index < len(history) or stamp < self._time:
             # Late: restart from the posterior just before its stamp.
             self._restore(history[index - 1].posterior if index else self._base)
@@ -361,19 +393,25 @@ class TargetLIEKF:
         """Mean and 6×6 error-state covariance at :attr:`time` (``odom`` frame; see TargetEstimate).
 
         ``stopped`` is True while the track is held (ZUPT, or heading not yet resolved). The same
-        object is returned until the state changes: treat its arrays as read-only.
+        object is returned until the state changes: treat its arrays as read-only. Brings the
+        covariance up to date: a caller that needs only the mean should read :meth:`mean`.
         """
         if self._estimate is None:
-            self._estimate = TargetEstimate(
-                stamp=self._time,
-                position=np.array((self._x, self._y, self._z)),
-                heading=self._theta,
-                yaw_rate=self._omega,
-                speed=self._speed,
-                covariance=self._P.copy(),
-                stopped=self._stopped,
-            )
+            self._materialize()
+            mean = self.mean()
+            self._estimate = TargetEstimate(mean.stamp, mean.position, mean.heading, mean.yaw_rate, mean.speed,
+                                            self._P.copy(), mean.stopped)
         return self._estimate
+
+    def mean(self) -> TargetMean:
+        """The mean at :attr:`time` without the covariance (no propagation of P; see :meth:`estimate`).
+
+        The same object is returned until the state changes: treat its position as read-only.
+        """
+        if self._mean is None:
+            self._mean = TargetMean(self._time, np.array((self._x, self._y, self._z)), self._theta, self._omega,
+                                    self._speed, self._stopped)
+        return self._mean
 
     # ---------------------------------------------------------------------------- bookkeeping
 
@@ -382,11 +420,13 @@ class TargetLIEKF:
         return UpdateResult(False, math.nan, reason, False)
 
     def _snapshot(self) -> _Snapshot:
+        self._materialize()  # a no-op where called now (just after an update); a snapshot must never hold a stale P
         return _Snapshot(self._time, self._x, self._y, self._theta, self._omega, self._speed, self._z,
                          self._P.copy(), self._stopped, self._resolved, self._rejections, self._hold_fixes)
 
     def _restore(self, s: _Snapshot) -> None:
-        self._time, self._x, self._y, self._theta = s.time, s.x, s.y, s.theta
+        self._time = self._P_time = s.time
+        self._x, self._y, self._theta = s.x, s.y, s.theta
         self._omega, self._speed, self._z = s.omega, s.speed, s.z
         self._P[...] = s.P
         self._stopped, self._resolved, self._rejections = s.stopped, s.resolved, s.rejections
@@ -407,36 +447,43 @@ class TargetLIEKF:
 
     def _propagate_to(self, t: float) -> None:
         if t > self._time:
-            self._propagate(t - self._time)
+            self._advance_mean(t - self._time)
             self._time = t
-        self._estimate = None
+        self._estimate = self._mean = None
 
-    def _propagate(self, dt: float) -> None:
-        """Mean by the exact SE(2) exponential, covariance by P ← Φ P Φᵀ + Q_d (both exact for constant A)."""
+    def _advance_mean(self, dt: float) -> None:
+        """Mean over ``dt`` s by the exact SE(2) exponential of the body twist (v̂ dt, 0, ω̂ dt)."""
+        dx, dy, dtheta = exp_se2(self._speed * dt, 0.0, self._omega * dt)
+        theta = self._theta
+        c, s = math.cos(theta), math.sin(theta)
+        self._x += c * dx - s * dy
+        self._y += s * dx + c * dy
+        self._theta = wrap_angle(theta + dtheta)
+
+    def _materialize(self) -> None:
+        """Bring P up to :attr:`time` from when it was last: P ← Φ P Φᵀ + Q_d over the whole interval (A constant)."""
+        dt = self._time - self._P_time
+        if not (dt > 0.0 and self._initialized):
+            return
         omega, speed, held = self._omega, self._speed, self._stopped
         key = (omega, speed, held)
         if key != self._cache_key:
             self._cache.clear()
             self._cache_key = key
-        # Ticks at a fixed rate give intervals equal up to the rounding of the stamps (~1e-14 s at
+        # Reads at a fixed rate give intervals equal up to the rounding of the stamps (~1e-14 s at
         # t ~ 100 s): reuse Φ, Q_d within 1 ps (relative error < 1e-10).
         slot = round(dt * 1e12)
         cached = self._cache.get(slot)
         if cached is None:
-            if len(self._cache) >= 4:  # a late measurement's odd intervals: keep the cache small
+            if len(self._cache) >= 4:  # odd intervals (late measurements, irregular reads): keep it small
                 self._cache.clear()
             cached = discretize(dt, omega, speed, self._q_held if held else self._q_moving, coupled=not held)
             self._cache[slot] = cached
         Phi, Qd = cached
-        dx, dy, dtheta = exp_se2(speed * dt, 0.0, omega * dt)
-        c, s = math.cos(self._theta), math.sin(self._theta)
-        self._x += c * dx - s * dy
-        self._y += s * dx + c * dy
-        self._theta = wrap_angle(self._theta + dtheta)
-        P, tmp = self._P, self._tmp
-        np.matmul(Phi, P, out=tmp)
-        np.matmul(tmp, Phi.T, out=P)
+        P = self._P
+        Phi.dot(P, out=self._tmp).dot(Phi.T, out=P)
         P += Qd
+        self._P_time = self._time
 
     # ---------------------------------------------------------------------------------- update
 
@@ -448,6 +495,7 @@ class TargetLIEKF:
         from initial_std, uncorrelated; v̂ = ω̂ = 0.
         """
         self._initialized = True
+        self._P_time = self._time
         self._x, self._y, self._z = point
         self._theta = self._omega = self._speed = 0.0
         n00, n01, n02, n11, n12, n22 = cov
@@ -468,6 +516,7 @@ class TargetLIEKF:
 
     def _correct(self, point: _Point, cov: _Cov) -> UpdateResult:
         """Process one measurement at the current time (the state is the prior at its stamp)."""
+        self._materialize()
         if self._stopped:
             # Every fix of a hold counts for the motion test, gated ones included: a target that
             # drives off is exactly what the held model rejects.
@@ -485,8 +534,11 @@ class TargetLIEKF:
         r02 = c * n02 + s * n12
         r12 = c * n12 - s * n02
         P = self._P
-        a, b, e = P[0, 0] + r00, P[0, 1] + r01, P[0, 5] + r02
-        d, f, g = P[1, 1] + r11, P[1, 5] + r12, P[5, 5] + n22
+        C = P.take(_MEAS, axis=1)  # P Hᵀ (6, 3)
+        rows = C.tolist()
+        (p00, p01, p05), p11, p15, p55 = rows[0], rows[1][1], rows[1][2], rows[5][2]
+        a, b, e = p00 + r00, p01 + r01, p05 + r02
+        d, f, g = p11 + r11, p15 + r12, p55 + n22
         # S⁻¹ from the cofactors of the symmetric S = [[a, b, e], [b, d, f], [e, f, g]].
         c00, c01, c02 = d * g - f * f, e * f - b * g, b * f - d * e
         c11, c12, c22 = a * g - e * e, b * e - a * f, a * d - b * b
@@ -504,18 +556,19 @@ class TargetLIEKF:
             self._start(point, cov)
             return UpdateResult(True, nis, None, True)
         self._rejections = 0
-        # K = P Hᵀ S⁻¹, δ = K z = P Hᵀ (S⁻¹ z); Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ.
-        PHt = P.take(_MEAS, axis=1)
+        # K = P Hᵀ S⁻¹, δ = K z = P Hᵀ (S⁻¹ z); Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, computed
+        # as G B Gᵀ with G = [I − KH | K], B = blockdiag(P, R). ndarray.dot: numpy's matmul costs
+        # ~3× more per call on 6×6 operands.
         inv = 1.0 / det
-        K = PHt @ np.array(((c00 * inv, c01 * inv, c02 * inv), (c01 * inv, c11 * inv, c12 * inv),
-                            (c02 * inv, c12 * inv, c22 * inv)))
-        delta = (PHt @ np.array((w0, w1, w2))).tolist()
-        IKH = _EYE6 - K @ _H
+        K = C.dot(np.array(((c00 * inv, c01 * inv, c02 * inv), (c01 * inv, c11 * inv, c12 * inv),
+                            (c02 * inv, c12 * inv, c22 * inv))))
+        delta = [r0 * w0 + r1 * w1 + r2 * w2 for r0, r1, r2 in rows]
+        G = _JOSEPH_LEFT - K.dot(_JOSEPH_RIGHT)
+        B = self._joseph_block
+        B[:6, :6] = P
+        B[6:, 6:] = ((r00, r01, r02), (r01, r11, r12), (r02, r12, n22))
+        G.dot(B, out=self._tmp69).dot(G.T, out=P)
         tmp = self._tmp
-        np.matmul(IKH, P, out=tmp)
-        KR = K @ np.array(((r00, r01, r02), (r01, r11, r12), (r02, r12, n22)))
-        np.matmul(tmp, IKH.T, out=P)
-        P += KR @ K.T
         np.add(P, P.T, out=tmp)
         np.multiply(tmp, 0.5, out=P)
         self._apply(delta)

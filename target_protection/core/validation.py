@@ -2,14 +2,28 @@
 
 A parameter set is refused as a whole, with a message naming the offending key, so that a
 Defender node or a scenario file never starts half-configured.
+
+:func:`from_mapping` first checks every given value against its field's annotation (``float``, ``int``,
+``bool``, ``str``, ``tuple[...]`` and ``X | None``), so that no ``validate()`` ever compares a string
+or a mapping, and no parameter a ``validate()`` forgets can be NaN: every ``float`` parameter is
+finite (an "unlimited" one is ``None``), an ``int`` given for a ``float`` is stored as a float.
+Every number, float or int, is also at most :data:`MAX_MAGNITUDE` in magnitude.
 """
 
 from __future__ import annotations
 
 import math
+import types
+import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import fields, is_dataclass, replace
+from functools import cache
 from typing import Any, TypeVar
+
+MAX_MAGNITUDE = 1e12
+"""Largest magnitude of any numeric parameter (SI units): beyond it a value is a typo in this domain
+(7 AU, 30 000 years), and below it every square, product or count the code forms stays far from
+float overflow and from the 64-bit limits of counts and buffer sizes."""
 
 
 class ParameterError(ValueError):
@@ -20,13 +34,23 @@ class ParameterError(ValueError):
         self.key = key
         self.message = message
 
+    def __reduce__(self) -> tuple[type[ParameterError], tuple[str, str]]:
+        # Pickled by its two fields: raised in a campaign's worker process, it reaches the parent intact.
+        return (type(self), (self.key, self.message))
+
 
 def _finite(key: str, value: float) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParameterError(key, f"must be a number, got {value!r}")
-    if not math.isfinite(value):
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond float's range
+        number = math.inf
+    if not math.isfinite(number):
         raise ParameterError(key, f"must be finite, got {value!r}")
-    return float(value)
+    if abs(number) > MAX_MAGNITUDE:
+        raise ParameterError(key, f"must be at most {MAX_MAGNITUDE:g} in magnitude, got {value!r}")
+    return number
 
 
 def require_positive(key: str, value: float) -> None:
@@ -49,6 +73,7 @@ def require_range(key: str, value: float, low: float, high: float) -> None:
 def require_int_at_least(key: str, value: int, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int):
         raise ParameterError(key, f"must be an integer, got {value!r}")
+    _finite(key, value)
     if value < low:
         raise ParameterError(key, f"must be >= {low}, got {value!r}")
 
@@ -71,9 +96,47 @@ def require_all_positive(key: str, values: Iterable[float], length: int) -> None
 T = TypeVar("T")
 
 
+@cache
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _typed(key: str, value: Any, hint: Any) -> Any:
+    """``value`` checked against the type ``hint`` of its field (ParameterError naming ``key``): floats
+    finite (ints accepted, as floats), lists as tuples; a type not listed in the module doc passes."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        if value is None and type(None) in args:
+            return None
+        options = [arg for arg in args if arg is not type(None)]
+        return _typed(key, value, options[0]) if len(options) == 1 else value
+    if hint is float:
+        return _finite(key, value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParameterError(key, f"must be an integer, got {value!r}")
+        _finite(key, value)
+    elif hint is bool:
+        require_bool(key, value)
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ParameterError(key, f"must be a string, got {value!r}")
+    elif origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ParameterError(key, f"must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            args = (args[0],) * len(value)
+        elif len(value) != len(args):
+            raise ParameterError(key, f"must have {len(args)} entries, got {len(value)}")
+        pairs = enumerate(zip(value, args, strict=True))
+        return tuple(_typed(f"{key}[{index}]", item, arg) for index, (item, arg) in pairs)
+    return value
+
+
 def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "", base: T | None = None) -> T:
     """Build dataclass ``cls`` from ``data`` over ``base`` (default: ``cls()``), nested dataclasses
-    recursed over their own current values, refusing unknown keys; then call ``validate()``.
+    recursed over their own current values, refusing unknown keys and values of the wrong type for
+    their field (module doc); then call ``validate()``.
 
     Lists become tuples so that the result stays hashable and immutable.
     """
@@ -81,19 +144,21 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "", base: 
         raise ParameterError(prefix.rstrip(".") or "<root>", f"must be a mapping, got {type(data).__name__}")
     assert is_dataclass(cls)
     known = {f.name: f for f in fields(cls)}
+    for name in data:
+        if not isinstance(name, str):  # YAML keys may be numbers, null, lists...
+            raise ParameterError(f"{prefix}{name!r}", "not a parameter name (a key must be a name)")
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ParameterError(prefix + str(unknown[0]), f"unknown key (known: {', '.join(sorted(known))})")
     default = cls() if base is None else base
+    hints = _field_types(cls)
     changes: dict[str, Any] = {}
     for name, value in data.items():
         current = getattr(default, name)
         if is_dataclass(current):
             changes[name] = from_mapping(type(current), value, f"{prefix}{name}.", current)
-        elif isinstance(value, list):
-            changes[name] = tuple(value)
         else:
-            changes[name] = value
+            changes[name] = _typed(prefix + name, value, hints[name])
     result = replace(default, **changes)  # type: ignore[type-var]
     validate = getattr(result, "validate", None)
     if validate is not None:

@@ -12,7 +12,9 @@ on real drones plus a truth source) into the :class:`RunLog` the metrics read; :
 gives each Defender's inputs (odometry and scans, never its estimates); :func:`replay_offline` feeds
 them to fresh :class:`DefenderBrain` s. Every way a bag can be unreadable — missing, truncated,
 corrupt (CRCs are verified when present), or a ``metadata.yaml`` that disagrees with the storage —
-raises :class:`BagError` with the reason.
+raises :class:`BagError` with the reason. The MCAP files are walked and verified by the ``mcap``
+reference reader (:func:`_scan_mcap` says what it leaves to us); their messages are read from the
+data section alone, so a file without summary (an unindexed writer's) reads as well.
 
 Time alignment (read_log, replay): the sample grid is the header stamps of ``/truth/target_ground``;
 every other stream contributes, at each grid time, its latest message stamped at or before it and
@@ -27,13 +29,14 @@ rotation survives the quaternion round trip, as without drift; see :mod:`~target
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import re
 import struct
 import time
 import zlib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import chain
 from pathlib import Path, PurePath
@@ -41,6 +44,10 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 from numpy.typing import NDArray
 from rosbags.interfaces import (
     Connection,
@@ -132,13 +139,13 @@ _CHUNK_BYTES = 2**20  # rosbags' chunk size
 class _FastMcapWriter(McapWriter):
     """rosbags' MCAP storage writer with a batched message path (:meth:`write_many`: one struct call
     per record where the stock ``write`` makes seven small writes, the largest share of recording a
-    run; same bytes), keeping each chunk's CRC for :func:`_seal_mcap`."""
+    run; same bytes), keeping each chunk's file offset and CRC for :func:`_seal_mcap`."""
 
-    chunk_crcs: list[int]
+    chunk_seals: list[tuple[int, int]]  # (file offset, CRC) of each chunk
 
     def __init__(self, path: Path, compression: CompressionMode) -> None:
         super().__init__(path, compression)
-        self.chunk_crcs = []
+        self.chunk_seals = []
 
     def write_many(self, messages: Sequence[tuple[int, int, bytes | memoryview]]) -> None:
         """Append (channel id, log time ns, CDR data) records, in order, as ``write`` would."""
@@ -161,7 +168,7 @@ class _FastMcapWriter(McapWriter):
 
     def close_chunk(self) -> None:
         # The CRC of the uncompressed records, for the seal (rosbags writes 0: "no CRC").
-        self.chunk_crcs.append(zlib.crc32(self.chunk.bio.getbuffer()))
+        self.chunk_seals.append((self.bio.tell(), zlib.crc32(self.chunk.bio.getbuffer())))
         super().close_chunk()
 
 
@@ -300,7 +307,7 @@ class BagRecorder:
         storage = self._writer.storage
         assert isinstance(storage, _FastMcapWriter)
         self._writer.close()
-        _seal_mcap(storage.path, storage.chunk_crcs)
+        _seal_mcap(storage.path, storage.chunk_seals)
 
     def __enter__(self) -> BagRecorder:
         return self
@@ -496,89 +503,32 @@ class _Packer:
 
 # ---------------------------------------------------------------------------------------------- MCAP integrity
 
-def _string(data: bytes | bytearray, pos: int) -> tuple[str, int]:
-    (length,) = _U32.unpack_from(data, pos)
-    end = pos + 4 + length
-    if end > len(data):
-        raise struct.error("string past the end of its record")
-    return bytes(data[pos + 4:end]).decode(), end
-
-
-def _chunk_records(data: bytes | bytearray, pos: int, end: int) -> tuple[int, bytes]:
-    """(stored CRC, uncompressed records) of the chunk record at ``pos``."""
-    body = pos + 9
-    (uncompressed_size,) = _U64.unpack_from(data, body + 16)
-    (crc,) = _U32.unpack_from(data, body + 24)
-    compression, at = _string(data, body + 28)
-    (size,) = _U64.unpack_from(data, at)
-    if at + 8 + size != end:
-        raise struct.error("chunk records do not fill the chunk record")
-    return crc, decompress(bytes(data[at + 8:end]), compression, uncompressed_size, 0)
-
-
-def _footer(data: bytes | bytearray) -> tuple[int, int, int, int]:
-    """(footer offset, summary_start, summary_offset_start, summary_crc); BagError if malformed."""
-    if len(data) < 2 * len(_MAGIC) + _FOOTER_SIZE or data[:8] != _MAGIC:
-        raise BagError("not an MCAP file (no MCAP magic at its start, or too short)")
-    if data[-8:] != _MAGIC:
-        raise BagError("truncated: the MCAP ends without its closing magic (cut, or never closed)")
-    at = len(data) - len(_MAGIC) - _FOOTER_SIZE
-    op, length = _RECORD.unpack_from(data, at)
-    if op != _OP_FOOTER or length != 20:
-        raise BagError("corrupt MCAP footer")
-    summary_start, summary_offset_start = struct.unpack_from("<QQ", data, at + 9)
-    (summary_crc,) = _U32.unpack_from(data, at + 25)
-    return at, summary_start, summary_offset_start, summary_crc
-
-
-def _walk(data: bytes | bytearray, start: int, stop: int) -> Iterable[tuple[int, int, int]]:
-    """(opcode, offset, end) of each record between ``start`` and ``stop``; BagError when one overruns."""
-    pos = start
-    while pos < stop:
-        if pos + 9 > stop:
-            raise BagError(f"corrupt MCAP: a record header at byte {pos} runs past its section")
-        op, length = _RECORD.unpack_from(data, pos)
-        end = pos + 9 + length
-        if end > stop:
-            raise BagError(f"corrupt MCAP: the record at byte {pos} (opcode {op:#04x}) runs past its section")
-        yield op, pos, end
-        pos = end
-
-
-def _data_end(data: bytes | bytearray, footer: int, summary_start: int) -> int:
-    """Offset of the DataEnd record (the data section is walked record by record)."""
-    stop = summary_start or footer
-    if not len(_MAGIC) < stop <= footer:
-        raise BagError("corrupt MCAP footer: summary offset out of the file")
-    for op, pos, end in _walk(data, len(_MAGIC), stop):
-        if pos == len(_MAGIC) and op != _OP_HEADER:
-            raise BagError("corrupt MCAP: no header record")
-        if op == _OP_DATA_END:
-            if end != stop:
-                raise BagError("corrupt MCAP: data after the end of the data section")
-            return pos
-    raise BagError("corrupt MCAP: no DataEnd record")
-
-
-def _seal_mcap(path: Path, chunk_crcs: Sequence[int]) -> None:
-    """Write the chunk (given, in file order), data-section and summary CRC-32s into an MCAP
-    written without them."""
+def _seal_mcap(path: Path, chunks: Sequence[tuple[int, int]]) -> None:
+    """Write the chunk CRC-32s (given with each chunk's file offset), the data section's and the
+    summary's into an MCAP that rosbags wrote without them (its summary follows DataEnd directly)."""
     data = bytearray(path.read_bytes())
-    footer, summary_start, _, _ = _footer(data)
-    data_end = _data_end(data, footer, summary_start)
-    chunks = [pos for op, pos, _ in _walk(data, len(_MAGIC), data_end) if op == _OP_CHUNK]
-    if len(chunks) != len(chunk_crcs):
-        raise AssertionError(f"{path}: {len(chunks)} chunks, {len(chunk_crcs)} CRCs")
-    for pos, crc in zip(chunks, chunk_crcs, strict=True):
-        _U32.pack_into(data, pos + 9 + 24, crc)  # after message start/end times and uncompressed size
+    footer = len(data) - len(_MAGIC) - _FOOTER_SIZE
+    (summary_start,) = _U64.unpack_from(data, footer + 9)
+    data_end = summary_start - 13  # DataEnd: opcode, length, data_section_crc
+    if data[footer] != _OP_FOOTER or data[data_end] != _OP_DATA_END or any(data[at] != _OP_CHUNK for at, _ in chunks):
+        raise AssertionError(f"{path}: not the layout rosbags writes")
+    for at, crc in chunks:
+        _U32.pack_into(data, at + 9 + 24, crc)  # after message start/end times and uncompressed size
     _U32.pack_into(data, data_end + 9, zlib.crc32(memoryview(data)[:data_end]))
-    if summary_start:
-        _U32.pack_into(data, footer + 25, zlib.crc32(memoryview(data)[summary_start:footer + 25]))
+    _U32.pack_into(data, footer + 25, zlib.crc32(memoryview(data)[summary_start:footer + 25]))
     path.write_bytes(data)
 
 
 _MESSAGE_HEAD = struct.Struct("<HIQ")  # channel id, sequence, log time
 _U16 = struct.Struct("<H")
+
+
+def _string(data: bytes, pos: int) -> tuple[str, int]:
+    (length,) = _U32.unpack_from(data, pos)
+    end = pos + 4 + length
+    if end > len(data):
+        raise struct.error("string past the end of its record")
+    return data[pos + 4:end].decode(), end
 
 
 class _Scan:
@@ -598,11 +548,40 @@ class _Scan:
         """Channel and schema ids are per file."""
         self._schemas, self._channels = {}, {}
 
-    def records(self, data: bytes | bytearray, start: int, stop: int) -> None:
-        """The schema, channel and message records among the records in ``data[start:stop]``."""
+    def schema(self, sid: int, name: str) -> None:
+        self._schemas[sid] = name
+
+    def channel(self, cid: int, sid: int, topic: str, encoding: str) -> None:
+        type_name = self._schemas.get(sid)
+        if type_name is None or encoding != "cdr":
+            raise BagError(f"channel {topic}: schema {sid} unknown or encoding {encoding!r} is not cdr")
+        if self.types.setdefault(topic, type_name) != type_name:
+            raise BagError(f"topic {topic} carries two types, {self.types[topic]} and {type_name}")
+        self.counts.setdefault(topic, 0)
+        self._channels[cid] = (topic, self.streams.get(topic))
+
+    def message(self, cid: int, received: int, data: bytes) -> None:
+        """A message outside chunks (MCAP writers that do not chunk)."""
+        entry = self._channels.get(cid)
+        if entry is None:
+            raise BagError(f"corrupt MCAP: a message on channel {cid}, which has no channel record")
+        topic, stream = entry
+        self.counts[topic] += 1
+        if stream is not None:
+            stream.received.append(received)
+            stream.order.append(self.order)
+            stream.data.append(data)
+        self.order += 1
+        self.span(received, received)
+
+    def records(self, data: bytes) -> None:
+        """The schema, channel and message records of one (decompressed, verified) chunk.
+
+        Hand-unpacked: the reference reader's own chunk parsing builds a record object per message,
+        6x slower than this loop on our bags (where messages are most of the reading time)."""
         record, head = _RECORD.unpack_from, _MESSAGE_HEAD.unpack_from
         counts, channels = self.counts, self._channels
-        pos = start
+        pos, stop = 0, len(data)
         while pos < stop:
             op, length = record(data, pos)
             end = pos + 9 + length
@@ -620,13 +599,15 @@ class _Scan:
                 if stream is not None:
                     stream.received.append(received)
                     stream.order.append(self.order)
-                    stream.data.append(bytes(data[pos + 31:end]))
+                    stream.data.append(data[pos + 31:end])
                 self.order += 1
             elif op == _OP_SCHEMA:
                 (sid,) = _U16.unpack_from(data, pos + 9)
-                self._schemas[sid] = _string(data, pos + 11)[0]
+                self.schema(sid, _string(data, pos + 11)[0])
             elif op == _OP_CHANNEL:
-                self._channel(data, pos + 9)
+                cid, sid = struct.unpack_from("<HH", data, pos + 9)
+                topic, at = _string(data, pos + 13)
+                self.channel(cid, sid, topic, _string(data, at)[0])
             pos = end
 
     def span(self, first: int, last: int) -> None:
@@ -634,70 +615,89 @@ class _Scan:
         self.first = first if self.first < 0 else min(self.first, first)
         self.last = max(self.last, last)
 
-    def _channel(self, data: bytes | bytearray, at: int) -> None:
-        cid, sid = struct.unpack_from("<HH", data, at)
-        topic, at = _string(data, at + 4)
-        encoding, _ = _string(data, at)
-        type_name = self._schemas.get(sid)
-        if type_name is None or encoding != "cdr":
-            raise BagError(f"channel {topic}: schema {sid} unknown or encoding {encoding!r} is not cdr")
-        if self.types.setdefault(topic, type_name) != type_name:
-            raise BagError(f"topic {topic} carries two types, {self.types[topic]} and {type_name}")
-        self.counts.setdefault(topic, 0)
-        self._channels[cid] = (topic, self.streams.get(topic))
+
+class _StreamReader(StreamReader):
+    """The reference stream reader, skipping MessageIndex records unparsed (their bytes still enter
+    the data-section CRC): messages are read from the chunks, and parsing the index entry by entry
+    was 70 % of the reading time. (Should mcap rename this hook, the override only stops saving time.)"""
+
+    def _read_record(self, opcode: int, length: int) -> McapRecord | None:
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)
+            return None
+        return super()._read_record(opcode, length)
 
 
 def _scan_mcap(path: Path, scan: _Scan) -> str | None:
-    """Verify one MCAP file's structure and every CRC it carries while collecting its messages into
-    ``scan``; its embedded rosbag2 metadata (YAML text), if any."""
+    """Verify one MCAP file while collecting its messages into ``scan``; its embedded rosbag2
+    metadata (YAML text), if any.
+
+    The reference reader (``mcap``) walks the records, checks the magic at both ends and verifies
+    the data section's CRC; each chunk is decompressed and checked against its CRC by rosbags'
+    ``decompress``. Neither library checks the summary's CRC, nor that DataEnd came and that nothing
+    follows the closing magic: that is done here (the summary is what other tools index the file by).
+    """
     try:
         data = path.read_bytes()
     except OSError as error:
         raise BagError(f"cannot read {path}: {error.strerror}") from None
     scan.start_file()
     try:
-        footer, summary_start, summary_offset_start, summary_crc = _footer(data)
-        data_end = _data_end(data, footer, summary_start)
-        (data_crc,) = _U32.unpack_from(data, data_end + 9)
-        if data_crc and zlib.crc32(memoryview(data)[:data_end]) != data_crc:
-            raise BagError("corrupt MCAP: the data section fails its CRC")
-        if summary_start:
-            if summary_crc and zlib.crc32(memoryview(data)[summary_start:footer + 25]) != summary_crc:
-                raise BagError("corrupt MCAP: the summary fails its CRC")
-            if summary_offset_start and not summary_start <= summary_offset_start <= footer:
-                raise BagError("corrupt MCAP footer: summary offset section out of the summary")
-            for _ in _walk(data, summary_start, footer):
-                pass
-        embedded = None
-        for op, pos, end in _walk(data, len(_MAGIC), data_end):
-            if op == _OP_CHUNK:
-                crc, records = _chunk_records(data, pos, end)
-                if crc and zlib.crc32(records) != crc:
-                    raise BagError(f"corrupt MCAP: chunk at byte {pos} fails its CRC")
-                before = scan.order
-                scan.records(records, 0, len(records))
-                if scan.order > before:
-                    scan.span(*struct.unpack_from("<QQ", data, pos + 9))
-            elif op in (0x05, _OP_SCHEMA, _OP_CHANNEL):
-                scan.records(data, pos, end)
-                if op == 0x05:
-                    (received,) = _U64.unpack_from(data, pos + 9 + 6)
-                    scan.span(received, received)
-            elif op == _OP_METADATA:
-                name, at = _string(data, pos + 9)
-                if name == "rosbag2":
-                    at += 4  # byte length of the map
-                    while at < end:
-                        key, at = _string(data, at)
-                        value, at = _string(data, at)
-                        if key == "serialized_metadata":
-                            embedded = value
-    except (struct.error, UnicodeDecodeError, ValueError) as error:
-        raise BagError(f"{path.name}: corrupt MCAP: {error}") from None
+        return _read_mcap(data, scan)
     except BagError as error:
         raise BagError(f"{path.name}: {error}") from None
-    except Exception as error:  # rosbags' decompressors raise their own types (ReaderError, zstd, lz4)
-        raise BagError(f"{path.name}: corrupt MCAP chunk: {error}") from None
+
+
+def _read_mcap(data: bytes, scan: _Scan) -> str | None:
+    """:func:`_scan_mcap` of the file's bytes; the libraries' exceptions as BagError."""
+    stream = io.BytesIO(data)
+    reader = _StreamReader(stream, emit_chunks=True, validate_crcs=True, record_size_limit=len(data))
+    embedded = None
+    data_ended = footer_seen = False
+    try:
+        for index, record in enumerate(reader.records):
+            if index == 0 and not isinstance(record, Header):
+                raise BagError("corrupt MCAP: no header record")
+            if isinstance(record, Footer):
+                footer_seen = True
+                if not data_ended:
+                    raise BagError("corrupt MCAP: no DataEnd record")
+                covered = memoryview(data)[record.summary_start:stream.tell() - 4]  # up to the CRC itself
+                if record.summary_start and record.summary_crc and zlib.crc32(covered) != record.summary_crc:
+                    raise BagError("corrupt MCAP: the summary fails its CRC")
+            elif data_ended:
+                continue  # the summary repeats what the data section holds
+            elif isinstance(record, Chunk):
+                try:
+                    records = decompress(record.data, record.compression, record.uncompressed_size,
+                                         record.uncompressed_crc)
+                except Exception as error:  # rosbags' ReaderError (size, CRC), or the decompressor's own
+                    raise BagError(f"corrupt MCAP chunk: {error}") from None
+                before = scan.order
+                scan.records(records)
+                if scan.order > before:
+                    scan.span(record.message_start_time, record.message_end_time)
+            elif isinstance(record, Schema):
+                scan.schema(record.id, record.name)
+            elif isinstance(record, Channel):
+                scan.channel(record.id, record.schema_id, record.topic, record.message_encoding)
+            elif isinstance(record, Message):
+                scan.message(record.channel_id, record.log_time, record.data)
+            elif isinstance(record, Metadata) and record.name == "rosbag2":
+                embedded = record.metadata.get("serialized_metadata")
+            elif isinstance(record, DataEnd):
+                data_ended = True
+    except InvalidMagic:
+        raise BagError("truncated: the MCAP ends without its closing magic" if footer_seen
+                       else "not an MCAP file (no MCAP magic at its start)") from None
+    except EndOfFile:
+        raise BagError("truncated: the MCAP ends inside a record (cut, or never closed)") from None
+    except CRCValidationError:
+        raise BagError("corrupt MCAP: the data section fails its CRC") from None
+    except (McapError, struct.error, ValueError) as error:  # a corrupt length, string or opcode
+        raise BagError(f"corrupt MCAP: {error}") from None
+    if stream.tell() != len(data):
+        raise BagError("corrupt MCAP: data after its closing magic")
     return embedded
 
 

@@ -90,6 +90,7 @@ def run(
 
 def _record(log: RunLog, k: int, truth: WorldTruth, brains: dict[str, DefenderBrain], index: dict[str, int],
             t: float) -> None:
+    """Sample k: the truth, and every Defender's phase, filter means (no covariance), gaps and radius."""
     log.t[k] = t
     log.ground_position[k] = truth.ground_position
     log.ground_heading[k] = truth.ground_heading
@@ -99,17 +100,20 @@ def _record(log: RunLog, k: int, truth: WorldTruth, brains: dict[str, DefenderBr
     log.intruder_velocity[k] = truth.intruder_velocity
     log.defender_position[k] = truth.defender_positions
     log.odom_from_world[k] = truth.odom_from_world
+    present = np.isfinite(truth.defender_positions.sum(axis=1))  # a removed Defender is NaN
+    phase, gaps, radius = log.phase[k], log.gaps[k], log.radius[k]
+    est_ground, est_intruder = log.est_ground[k], log.est_intruder[k]
     for name, brain in brains.items():
         i = index[name]
-        if not np.isfinite(truth.defender_positions[i]).all():
-            log.phase[k, i] = ABSENT
+        if not present[i]:
+            phase[i] = ABSENT
             continue
-        tele = brain.telemetry(t)
-        log.phase[k, i] = PHASE_CODE[tele.phase]
-        for target, row in ((tele.target_ground, log.est_ground), (tele.intruder, log.est_intruder)):
-            if target is not None:
-                row[k, i, :3] = target.position
-                row[k, i, 3:] = (target.heading, target.yaw_rate, target.speed)
-        if tele.gaps is not None:
-            log.gaps[k, i] = tele.gaps
-        log.radius[k, i] = tele.radius
+        phase[i] = PHASE_CODE[brain.phase]
+        for target_filter, row in ((brain.ground, est_ground), (brain.intruder, est_intruder)):
+            if target_filter.initialized:
+                mean = target_filter.mean()
+                x, y, z = mean.position.tolist()
+                row[i] = (x, y, z, mean.heading, mean.yaw_rate, mean.speed)
+        if brain.gap_filter.initialized:
+            gaps[i] = brain.gap_filter.gaps
+        radius[i] = brain.radius
