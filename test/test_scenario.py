@@ -74,7 +74,7 @@ def test_variants_differ_from_paper_only_where_they_say() -> None:
                                                                        stop_hold_s=(3.0, 8.0)))
     assert stops.target_ground.stop_hold_s[0] > paper.target_ground.stop_hold_s[0]
     loss = load_scenario("loss")
-    assert loss.loss.names == ("d3",) and loss.loss.times_s == (20.0,)
+    assert loss.n_defenders == 5 and loss.loss.names == ("d2", "d4") and loss.loss.times_s == (40.0, 40.0)
 
 
 def test_overrides_use_dotted_keys_and_keep_their_siblings() -> None:

@@ -108,6 +108,75 @@ def count_collisions(log: RunLog) -> int:
     return events
 
 
+RESPACING_TOLERANCE_DEG = 5.0  # formation error that counts as re-spaced after a Defender loss
+RESPACING_HOLD_S = 1.0  # ... once it has held that long (see respacing_time)
+
+
+def formation_error_series(log: RunLog, phase: Phase = Phase.PHASE1) -> FloatArray:
+    """(K,) formation error, deg: RMS over the active Defenders of (true CCW gap to the nearest-ahead
+    neighbour − 360°/n_active), around the true centre of ``phase`` (Target 1 in PHASE1, else Target 2).
+    NaN where not every active Defender is in ``phase`` or fewer than two are active."""
+    active = log.phase != ABSENT
+    in_phase = log.phase == PHASE_CODE[phase]
+    swarm = in_phase.any(axis=1) & np.all(in_phase | ~active, axis=1)
+    centre = log.ground_position if phase is Phase.PHASE1 else log.intruder_position
+    gaps = true_ahead_gaps(centre, log.defender_position, active)[0]
+    n_active = np.maximum(active.sum(axis=1), 1)
+    squared = np.where(active, (gaps - 2.0 * np.pi / n_active[:, None]) ** 2, 0.0)
+    rms = np.degrees(np.sqrt(squared.sum(axis=1) / n_active))
+    return np.where(swarm & (active.sum(axis=1) >= 2), rms, np.nan)
+
+
+def settling_time(t: FloatArray, error: FloatArray, threshold: float, start: float,
+                  hold_s: float = math.inf) -> float | None:
+    """Seconds from ``start`` until ``error`` (samples at times ``t``, s) is ``<= threshold`` and stays
+    there for ``hold_s`` seconds (default: for good).
+
+    The window is the stretch of finite errors that begins at the first finite sample at or after
+    ``start`` and ends before the next non-finite one (the quantity stops being defined: for
+    :func:`formation_error_series`, the swarm leaves the phase, e.g. at the first detection of an attack)
+    or at the end of the log. A run of samples within ``threshold`` qualifies if it lasts ``hold_s``
+    (from its first sample to the next sample above) or reaches the end of the window. The result is
+    the time of the first qualifying run's first sample minus ``start`` (0 when the error is defined and
+    within bounds from ``start`` on); None if the window is empty or no run qualifies.
+    """
+    after = np.flatnonzero((t >= start - 1e-9) & np.isfinite(error))
+    if after.size == 0:
+        return None
+    first = int(after[0])
+    undefined = np.flatnonzero(~np.isfinite(error[first:]))
+    stop = first + (int(undefined[0]) if undefined.size else len(error) - first)
+    times, window = t[first:stop], error[first:stop]
+    above = np.flatnonzero(window > threshold)
+    starts = np.concatenate(([0], above + 1))
+    ends = np.concatenate((above, [len(window)]))  # exclusive: the next sample above, or the window's end
+    at_end = ends == len(window)
+    held = np.zeros(len(starts), dtype=bool)
+    held[~at_end] = times[ends[~at_end]] - times[starts[~at_end]] >= hold_s - 1e-9
+    qualifies = np.flatnonzero((ends > starts) & (held | at_end))
+    if qualifies.size == 0:
+        return None
+    return max(0.0, float(times[starts[qualifies[0]]]) - start)
+
+
+def respacing_time(log: RunLog) -> float | None:
+    """Seconds from the first Defender loss (``removed:<name>`` event) until the Phase-1 formation error
+    of the remaining Defenders is within :data:`RESPACING_TOLERANCE_DEG` and holds there for
+    :data:`RESPACING_HOLD_S` (or until the swarm leaves Phase 1, whichever comes first; see
+    :func:`settling_time`). None without a loss, or if that never happens before the swarm leaves Phase 1.
+
+    Why a hold and not "for the rest of Phase 1": a 3-Defender encirclement of a manoeuvring Target 1
+    fluctuates by about 5° RMS in steady state (the ``paper`` scenario's Phase-1 formation error), so
+    "never above 5° again" would time the last steady-state excursion before the attack, not the
+    re-spacing; the hold rejects a mere crossing of 5° during the transient.
+    """
+    losses = [t for key, t in log.events.items() if key.startswith("removed:") and t is not None]
+    if not losses:
+        return None
+    return settling_time(log.t, formation_error_series(log, Phase.PHASE1), RESPACING_TOLERANCE_DEG, min(losses),
+                         RESPACING_HOLD_S)
+
+
 def _first_transition(log: RunLog, to: Phase, from_: Phase | None = None) -> float | None:
     times = [tr["t"] for tr in log.transitions if tr["to"] == to.value and (from_ is None or tr["from"] == from_.value)]
     return float(min(times)) if times else None
@@ -243,8 +312,19 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
             "nis_mean": _mean(consistency[:, 3]) if len(consistency) else None,
         },
         "rejected_inputs": log.counters,
+        "rejected_inputs_total": _totals(log.counters),
+        "respacing_time_s": respacing_time(log),
         "phases": {key: _phase_metrics(log, key, phase, returning) for key, phase in PHASE_KEYS.items()},
     }
+
+
+def _totals(counters: dict[str, dict[str, int]]) -> dict[str, int]:
+    """Rejected-input counts summed over Defenders, by reason (numeric, so campaigns summarize them)."""
+    totals: dict[str, int] = {}
+    for counts in counters.values():
+        for reason, count in counts.items():
+            totals[reason] = totals.get(reason, 0) + count
+    return dict(sorted(totals.items()))
 
 
 def z_error(log: RunLog, i: int, ground: bool = True) -> FloatArray:

@@ -96,6 +96,7 @@ class EmulatorNode(Node):  # type: ignore[misc]
                                          lambda m, s=store, n=name: self._on_command(n, s, m),
                                          topics.rclpy_qos(topic.qos))
         self._published_at = 0.0
+        self._active = set(self.world.active_defenders())
         self._events = 0
         self._started = False
         # The timer polls; ticks follow a fixed schedule (see _on_timer).
@@ -105,6 +106,8 @@ class EmulatorNode(Node):  # type: ignore[misc]
 
     # ---------------------------------------------------------------- commands
     def _on_command(self, name: str, store: dict[int, Any], message: Any) -> None:
+        if name not in self._active:
+            return  # a lost Defender whose process still runs: nothing would ever consume its commands
         store[msgconv.to_nanoseconds(msgconv.stamp_of(message))] = message
         now = msgconv.to_nanoseconds(self.world.t)
         if now in self._positions[name] and now in self._velocities[name]:
@@ -156,6 +159,7 @@ class EmulatorNode(Node):  # type: ignore[misc]
                 for stamp in [s for s in store if s <= now]:
                     del store[stamp]
         self.world.step(commands)
+        self._active = set(self.world.active_defenders())
         self._publish_state()
         if self.world.outcome is not None:
             self.finished = True

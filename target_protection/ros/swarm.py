@@ -6,6 +6,11 @@ CDR subscriptions (the offered QoS profiles go into the bag's metadata), waits f
 outcome event, then stops every child: SIGINT, then SIGTERM, then SIGKILL, each after a grace period.
 Children also get ``PR_SET_PDEATHSIG`` so that none outlives a crashed launcher. Metrics and figures
 are then computed from the bag with the same code as ``simulate``.
+
+Defender loss (scenario ``loss``): the emulator removes a lost Defender's vehicle at its loss time (sim
+time) and announces it on ``/truth/events`` (``removed:<name>``); on that event the launcher kills the
+Defender's process with SIGKILL, as an abrupt crash, and no longer expects it to run. The others learn
+of the loss only by no longer seeing it.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ class RecorderNode(Node):  # type: ignore[misc]
         super().__init__("recorder", context=context)
         self.recorder = recorder
         self.outcome: str | None = None
+        self.removed: list[tuple[str, float]] = []  # (Defender, sim time s) from removed:<name> events
         self.messages = 0
         self._now_ns = 0
         types = RclpyTypes()
@@ -56,6 +62,11 @@ class RecorderNode(Node):  # type: ignore[misc]
         self.create_subscription(types.get(topics.CLOCK), topics.CLOCK_TOPIC.name, self._on_clock,
                                  topics.rclpy_qos(topics.CLOCK_TOPIC.qos))
 
+    @property
+    def now_s(self) -> float:
+        """The latest sim time seen on ``/clock``, s."""
+        return self._now_ns / msgconv.NS_PER_S
+
     def _on_clock(self, message: Any) -> None:
         self._now_ns = max(self._now_ns, message.clock.sec * msgconv.NS_PER_S + message.clock.nanosec)
 
@@ -65,8 +76,11 @@ class RecorderNode(Node):  # type: ignore[misc]
 
     def _on_event(self, message: Any) -> None:
         document = json.loads(message.data)
-        if document.get("event") == "outcome":
+        event = str(document.get("event"))
+        if event == "outcome":
             self.outcome = str(document["outcome"])
+        elif event.startswith("removed:"):
+            self.removed.append((event.removeprefix("removed:"), float(document["t"])))
 
 
 def _die_with_parent() -> None:
@@ -103,6 +117,13 @@ class Children:
             ros_args += ["--params-file", str(params_file)]
         self.spawn(name, [sys.executable, "-m", "target_protection.ros.defender_node", "--name", name, *ros_args])
 
+    def kill(self, label: str) -> int:
+        """SIGKILL one child and reap it; returns its PID."""
+        process = self.processes[label]
+        process.kill()
+        process.wait()
+        return process.pid
+
     def check_running(self, labels: Sequence[str]) -> None:
         """RuntimeError if one of these children has exited."""
         for label in labels:
@@ -136,14 +157,15 @@ class Children:
 
 def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, seed: int, out: Path, rate: float,
               wall_timeout_s: float | None = None) -> dict[str, Any]:
-    """Run the scenario as separate processes; returns the launch record (PIDs, stats, outcome)."""
+    """Run the scenario as separate processes; returns the launch record (PIDs, stats, outcome, and
+    ``killed``: {Defender: {pid, sim_time_s: its loss time, killed_at_sim_s: /clock when killed}})."""
     domain = isolated_domain()
     out.mkdir(parents=True, exist_ok=True)
     stats_file = out / "tick_stats.json"
     children = Children(out / "logs", domain)
     context = Context()
     rclpy.init(context=context, domain_id=domain)
-    record: dict[str, Any] = {"domain_id": domain, "rate": rate}
+    record: dict[str, Any] = {"domain_id": domain, "rate": rate, "killed": {}}
     try:
         with BagRecorder(out / "bag", scenario.defender_names, scenario.name, seed,
                          params=scenario.defender) as bag:
@@ -159,9 +181,15 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
             record["pids"] = children.pids
             started = time.monotonic()
             emulator = children.processes["emulator"]
+            running = list(scenario.defender_names)
             while recorder.outcome is None and emulator.poll() is None:
                 executor.spin_once(timeout_sec=0.1)
-                children.check_running(scenario.defender_names)
+                for name, t in recorder.removed:
+                    if name in running:
+                        running.remove(name)
+                        record["killed"][name] = {"pid": children.kill(name), "sim_time_s": t,
+                                                  "killed_at_sim_s": recorder.now_s}
+                children.check_running(running)
                 if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
                     raise TimeoutError(f"no outcome after {wall_timeout_s} s of wall time")
             for _ in range(50):  # the last messages in flight

@@ -59,6 +59,7 @@ class Purpose(IntEnum):
     SENSOR_DEGRADATION = 4  # per Defender: dropout, outliers, latency jitter
     SENSOR_SHUFFLE = 5  # per Defender: order of the friendlies
     ODOMETRY_DRIFT = 6  # per Defender
+    SPOOF = 7  # per Defender: noise and jumps of the fake reports injected into its scans
 
 
 def stream(seed: int, purpose: Purpose, index: int = 0) -> np.random.Generator:
@@ -165,6 +166,13 @@ class World:
         self._in_yellow = False
         self.intercepted_by: str | None = None
 
+        spoof = scenario.sensors.spoof
+        unknown = sorted(set(spoof.defenders) - set(self.defender_names))
+        if unknown:
+            have = ", ".join(self.defender_names)
+            raise ParameterError("sensors.spoof.defenders", f"unknown Defender {unknown[0]!r} (have {have})")
+        victims = set(spoof.defenders or self.defender_names)
+
         layout = stream(seed, Purpose.LAYOUT)
         starts = self._place_defenders(layout)
         offsets = layout.integers(0, self._scan_period, scenario.n_defenders)
@@ -174,7 +182,8 @@ class World:
             frame = OdometryFrame((x, y, 0.0), yaw, scenario.odometry, SIM_DT, drift_rng)
             sensor = RelativeSensor(scenario.sensors, SIM_DT, stream(seed, Purpose.SENSOR_NOISE, i),
                                     stream(seed, Purpose.SENSOR_DEGRADATION, i),
-                                    stream(seed, Purpose.SENSOR_SHUFFLE, i))
+                                    stream(seed, Purpose.SENSOR_SHUFFLE, i),
+                                    stream(seed, Purpose.SPOOF, i) if name in victims else None)
             vehicle = Vehicle(scenario.vehicle, SIM_DT, (x, y, 0.0))
             self._defenders.append(_Defender(name, i, vehicle, yaw, frame, sensor, int(offsets[i])))
         self._by_name = {d.name: d for d in self._defenders}
@@ -215,6 +224,11 @@ class World:
         result: dict[str, float | None] = {key: self._events.get(key) for key in EVENT_NAMES}
         result.update({k: v for k, v in self._events.items() if k not in result})
         return result
+
+    def spoof_injected(self) -> dict[str, dict[str, int]]:
+        """Fake reports captured so far in each Defender's scans, by kind (``intruder``,
+        ``target_ground``); zeros for Defenders that are not victims (see ``sensors.spoof``)."""
+        return {d.name: dict(d.sensor.injected) for d in self._defenders}
 
     @property
     def truth(self) -> WorldTruth:

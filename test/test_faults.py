@@ -1,0 +1,260 @@
+"""Faults (issue 4): Defender loss and re-spacing, spoofed reports, degraded sensing."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from target_protection.analysis.metrics import (
+    RESPACING_HOLD_S,
+    compute_metrics,
+    formation_error_series,
+    respacing_time,
+    settling_time,
+)
+from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate
+from target_protection.core.types import Phase
+from target_protection.core.validation import ParameterError
+from target_protection.sim.runner import run
+from target_protection.sim.scenario import Scenario, load_scenario
+from target_protection.sim.sensors import RelativeSensor, SensorParams, SpoofParams
+from target_protection.sim.world import World
+
+LOSS_S = 2.0
+DETECTION_S = 9.0
+
+
+def _x_deg(t: np.ndarray, excursion: tuple[float, float] | None) -> np.ndarray:
+    """Spacing defect x (deg) of the remaining three: 30° at the loss, linearly to 0 at LOSS_S + 4 s,
+    plus an 8/√2° excursion (formation error 8°) over ``excursion`` (s)."""
+    x = 30.0 * np.clip(1.0 - (t - LOSS_S) / 4.0, 0.0, 1.0)
+    if excursion is not None:
+        x = np.where((t >= excursion[0]) & (t < excursion[1]), 8.0 / math.sqrt(2.0), x)
+    return x
+
+
+def loss_log(excursion: tuple[float, float] | None = None) -> RunLog:
+    """Five Defenders evenly spaced around a static Target 1 in PHASE1; d4 and d5 vanish at LOSS_S.
+    From then on the other three sit at 0°, 120° + x, 240° − x (gaps 120 + x, 120 − 2x, 120 + x: a
+    formation error of √2·x). At DETECTION_S, d1 leaves PHASE1 (the attack's detection)."""
+    samples = 1200
+    log = allocate("loss-test", 0, [f"d{i + 1}" for i in range(5)], samples, 0.01)
+    log.ground_position[:] = (0.5, -1.0, 0.2)
+    log.phase[:] = PHASE_CODE[Phase.PHASE1]
+    t = log.t
+    x = np.radians(_x_deg(t, excursion))
+    spin = 0.3 * t  # the formation turns rigidly: gaps are what counts
+    before = t < LOSS_S - 1e-9
+    angles = np.empty((samples, 5))
+    angles[:] = 2.0 * np.pi * np.arange(5) / 5.0
+    angles[~before, 0] = 0.0
+    angles[~before, 1] = 2.0 * np.pi / 3.0 + x[~before]
+    angles[~before, 2] = 4.0 * np.pi / 3.0 - x[~before]
+    angles += spin[:, None]
+    log.defender_position[..., 0] = 0.5 + 0.5 * np.cos(angles)
+    log.defender_position[..., 1] = -1.0 + 0.5 * np.sin(angles)
+    log.defender_position[..., 2] = 0.7
+    for i in (3, 4):
+        log.defender_position[~before, i] = np.nan
+        log.phase[~before, i] = ABSENT
+    log.phase[t >= DETECTION_S - 1e-9, 0] = PHASE_CODE[Phase.TRANSITION]
+    log.events = {"removed:d4": LOSS_S, "removed:d5": LOSS_S}
+    return log
+
+
+def test_formation_error_series_of_a_known_formation() -> None:
+    log = loss_log()
+    error = formation_error_series(log)
+    t = log.t
+    after = (t >= LOSS_S) & (t < DETECTION_S - 1e-9)
+    np.testing.assert_allclose(error[after], math.sqrt(2.0) * _x_deg(t[after], None), atol=1e-9)
+    assert np.allclose(error[t < LOSS_S - 1e-9], 0.0, atol=1e-9)  # five evenly spaced
+    assert np.isnan(error[t >= DETECTION_S - 1e-9]).all()  # not every active Defender in PHASE1
+
+
+def test_respacing_time_known_answers() -> None:
+    # √2·x <= 5° from t = LOSS_S + 4·(1 − 5/(30√2)) = LOSS_S + 3.5286 s: the next 10 ms sample.
+    settle = 4.0 * (1.0 - 5.0 / (30.0 * math.sqrt(2.0)))
+    assert respacing_time(loss_log()) == pytest.approx(math.ceil(settle * 100.0) / 100.0, abs=1e-9)
+    # An 8° excursion 1.47 s after settling: the hold was met, the answer stands.
+    assert respacing_time(loss_log((7.0, 7.3))) == pytest.approx(3.53, abs=1e-9)
+    # An excursion 0.67 s after settling breaks the hold: re-spaced when it ends (6.5 s).
+    assert respacing_time(loss_log((6.2, 6.5))) == pytest.approx(6.5 - LOSS_S, abs=1e-9)
+    # An excursion that ends too close to the detection still counts: the window ends there.
+    assert respacing_time(loss_log((5.8, DETECTION_S - 0.3))) == pytest.approx(DETECTION_S - 0.3 - LOSS_S, abs=1e-9)
+    # Never re-spaced before the swarm leaves Phase 1.
+    assert respacing_time(loss_log((5.8, DETECTION_S + 1.0))) is None
+    no_loss = loss_log()
+    no_loss.events = {}
+    assert respacing_time(no_loss) is None
+    assert RESPACING_HOLD_S == 1.0
+
+
+def test_settling_time_windows() -> None:
+    t = np.arange(10, dtype=np.float64)
+    error = np.array([np.nan, 9.0, 2.0, 9.0, 2.0, 2.0, 2.0, np.nan, 9.0, 9.0])
+    assert settling_time(t, error, 5.0, 0.0) == 4.0  # "for good": the window ends at t = 7 (NaN)
+    assert settling_time(t, error, 5.0, 0.0, hold_s=1.0) == 2.0  # 2 → 3 lasts 1 s
+    assert settling_time(t, error, 5.0, 0.0, hold_s=1.5) == 4.0
+    assert settling_time(t, error, 5.0, 4.0) == 0.0  # within bounds from the start on
+    assert settling_time(t, error, 5.0, 7.5) is None  # never within bounds
+    assert settling_time(t, np.full(10, np.nan), 5.0, 0.0) is None
+
+
+# ------------------------------------------------------------------------------------------ loss, headless
+
+def test_loss_scenario_respaces_within_15_s_and_keeps_containment() -> None:
+    scenario = load_scenario("loss", {"duration_s": 54.0, "intruder.enabled": False})
+    assert scenario.n_defenders == 5 and scenario.loss.times_s == (40.0, 40.0)
+    log = run(scenario, 0).log
+    metrics = compute_metrics(log)
+    assert log.events["removed:d2"] == log.events["removed:d4"] == 40.0
+    for name in ("d2", "d4"):
+        i = log.defenders.index(name)
+        assert (log.phase[log.t >= 40.0, i] == ABSENT).all() and np.isnan(log.defender_position[-1, i]).all()
+    respacing = metrics["respacing_time_s"]
+    assert respacing is not None and 0.0 < respacing <= 15.0
+    # Independent check of the claim: from then on three Defenders about 120° apart for >= the hold.
+    error = formation_error_series(log)
+    settled = (log.t >= 40.0 + respacing) & (log.t < 40.0 + respacing + RESPACING_HOLD_S)
+    assert (error[settled] <= 5.0).all()
+    phase1 = metrics["phases"]["phase1"]
+    assert phase1["containment_fraction"] >= 0.99
+    assert metrics["collisions"] == 0
+
+
+# ------------------------------------------------------------------------------------------ spoofing
+
+def _sensor(spoof: SpoofParams, noise: float = 0.0) -> RelativeSensor:
+    params = SensorParams(noise_std=noise, spoof=spoof)
+    params.validate()
+    rng = [np.random.default_rng(k) for k in range(4)]
+    return RelativeSensor(params, 0.01, rng[0], rng[1], rng[2], rng[3])
+
+
+def test_fake_intruder_reports_sit_at_the_offset_from_target_1() -> None:
+    spoof = SpoofParams(intruder_starts_s=(1.0, 2.0), intruder_scans=(1, 2), intruder_offset_m=(1.5, -0.5, 0.6))
+    sensor = _sensor(spoof)
+    relative = np.array([[2.0, 1.0, -0.5], [0.3, 0.4, 0.0]])  # Target 1, one friendly (world, − self)
+    yaw = 0.7
+    c, s = math.cos(yaw), math.sin(yaw)
+    seen = []
+    for stamp in np.arange(0.0, 3.01, 0.1):
+        scan = sensor.capture(float(stamp), relative, c, s, has_intruder=False)
+        if scan.intruder is not None:
+            seen.append(round(float(stamp), 1))
+            fake_world = relative[0] + (1.5, -0.5, 0.6)
+            expected = (c * fake_world[0] + s * fake_world[1], -s * fake_world[0] + c * fake_world[1], fake_world[2])
+            np.testing.assert_allclose(scan.intruder, expected, atol=1e-12)
+        assert scan.target_ground is not None and len(scan.friendlies) == 1
+    assert seen == [1.0, 2.0, 2.1]
+    assert sensor.injected == {"intruder": 3, "target_ground": 0}
+
+
+def test_fake_target_1_stream_replaces_every_kth_report_with_a_teleporting_ghost() -> None:
+    sensor = _sensor(SpoofParams(ground_stream_s=(1.0, 2.0), ground_every=3, ground_jump_m=(1.0, 2.0)))
+    relative = np.array([[2.0, 1.0, -0.5]])
+    jumps, stamps = [], []
+    for stamp in np.arange(0.0, 3.0, 0.1):
+        scan = sensor.capture(float(stamp), relative, 1.0, 0.0, has_intruder=False)
+        assert scan.target_ground is not None
+        jump = scan.target_ground - relative[0]
+        if np.linalg.norm(jump) > 1e-12:
+            jumps.append(jump)
+            stamps.append(round(float(stamp), 1))
+    assert stamps == [1.0, 1.3, 1.6, 1.9]
+    sizes = np.linalg.norm(jumps, axis=1)
+    assert ((sizes >= 1.0) & (sizes <= 2.0)).all()
+    assert min(np.linalg.norm(a - b) for a, b in itertools.pairwise(jumps)) > 0.1  # a new place each time
+    assert sensor.injected["target_ground"] == 4
+
+
+def test_spoof_parameters_are_validated() -> None:
+    with pytest.raises(ParameterError, match=r"sensors\.spoof\.intruder_scans"):
+        load_scenario("paper", {"sensors.spoof.intruder_starts_s": [1.0], "sensors.spoof.intruder_scans": [1, 2]})
+    with pytest.raises(ParameterError, match=r"sensors\.spoof\.intruder_scans\[0\]"):
+        load_scenario("paper", {"sensors.spoof.intruder_starts_s": [1.0], "sensors.spoof.intruder_scans": [0]})
+    with pytest.raises(ParameterError, match=r"sensors\.spoof\.ground_every"):
+        load_scenario("paper", {"sensors.spoof.ground_every": 0})
+    with pytest.raises(ParameterError, match=r"sensors\.spoof\.defenders"):
+        World(load_scenario("paper", {"sensors.spoof.defenders": ["d9"]}), 0)
+
+
+def _spoof_run(overrides: dict[str, object]) -> tuple[RunLog, dict[str, dict[str, int]]]:
+    scenario = load_scenario("spoof", {"duration_s": 31.0, "intruder.enabled": False, **overrides})
+    worlds: list[World] = []
+    log = run(scenario, 3, on_tick=lambda world, brains, commands: worlds.append(world) if not worlds else None).log
+    return log, worlds[0].spoof_injected()
+
+
+def test_spoofed_target_2_single_and_bursts_never_leave_phase_1_and_the_stream_is_gated() -> None:
+    log, injected = _spoof_run({})
+    assert all(counts == {"intruder": 5, "target_ground": 30} for counts in injected.values())
+    assert {tr["to"] for tr in log.transitions} == {"PHASE1"}  # takeoff only: never pulled away
+    assert (log.phase[log.t > 5.0] == PHASE_CODE[Phase.PHASE1]).all()
+    metrics = compute_metrics(log)
+    gated = {name: counts.get("gated", 0) for name, counts in metrics["rejected_inputs"].items()}
+    assert all(count >= 15 for count in gated.values())  # most of the 30 ghosts of each, at least
+    assert metrics["rejected_inputs_total"]["gated"] == sum(gated.values())
+    assert metrics["respacing_time_s"] is None  # no loss
+    # The same schedule without the stream: (almost) nothing gated, so the counts are the ghosts'.
+    clean, _ = _spoof_run({"sensors.spoof.ground_stream_s": None})
+    assert compute_metrics(clean)["rejected_inputs_total"].get("gated", 0) <= 5
+
+
+def test_a_burst_as_long_as_the_persistence_does_pull_the_swarm_away() -> None:
+    log, _ = _spoof_run({"sensors.spoof.intruder_starts_s": [10.0], "sensors.spoof.intruder_scans": [3],
+                         "sensors.spoof.ground_stream_s": None})
+    detections = [tr for tr in log.transitions if tr["cause"] == "attack:intruder_detected"]
+    assert sorted(tr["defender"] for tr in detections) == sorted(log.defenders)  # each once
+    assert all(10.0 <= tr["t"] <= 10.4 for tr in detections)  # at its third fake scan
+
+
+# ------------------------------------------------------------------------------------------ degraded sensing
+
+@pytest.mark.parametrize("name", ["dropout", "latency", "fov", "drift", "outliers"])
+def test_degraded_scenario_loads_and_runs(name: str) -> None:
+    scenario = load_scenario(name, {"duration_s": 6.0, "intruder.enabled": False})
+    assert isinstance(scenario, Scenario) and scenario.name == name
+    metrics = compute_metrics(run(scenario, 5).log)
+    assert metrics["outcome"] == "timeout" and metrics["sim_time_s"] == pytest.approx(6.0, abs=0.02)
+    if name != "fov":  # with a fixed heading and a 120° field of view some never settle (see the report)
+        rmse = metrics["phases"]["phase1"]["target_rmse_m"]
+        assert all(v is not None and v < 0.1 for v in rmse.values())
+
+
+# ------------------------------------------------------------------------------------------ ROS: loss kills
+
+@pytest.mark.skipif(os.environ.get("TP_SKIP_ROS") == "1", reason="ROS tests disabled")
+def test_swarm_kills_a_lost_defender_at_its_loss_time(tmp_path: Path) -> None:
+    pytest.importorskip("rclpy")
+    from target_protection.io.bag import read_log
+    from target_protection.ros.swarm import run_swarm
+    from target_protection.sim.scenario import parse_overrides
+
+    overrides = ["duration_s=6", "intruder.attack_start_s=5", "loss.names=[d3]", "loss.times_s=[3.0]"]
+    scenario = load_scenario("paper", parse_overrides(overrides))
+    record = run_swarm("paper", overrides, scenario, 7, tmp_path, rate=0, wall_timeout_s=120)
+    assert record["outcome"] == "timeout"
+    killed = record["killed"]
+    assert set(killed) == {"d3"}
+    assert killed["d3"]["sim_time_s"] == pytest.approx(3.0)
+    assert abs(killed["d3"]["killed_at_sim_s"] - 3.0) < 1.0  # /clock and the event race by a tick or so
+    assert record["exit_codes"][str(killed["d3"]["pid"])] == -signal.SIGKILL
+    for name, pid in record["pids"].items():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+        if name not in ("d3", "emulator"):
+            assert record["exit_codes"][str(pid)] != -signal.SIGKILL
+    log = read_log(tmp_path / "bag")
+    i = log.defenders.index("d3")
+    assert (log.phase[log.t >= 3.01, i] == ABSENT).all() and (log.phase[log.t < 2.9, i] != ABSENT).any()
+    others = [j for j, name in enumerate(log.defenders) if name != "d3"]
+    assert (log.phase[-1, others] == PHASE_CODE[Phase.PHASE1]).all()
+    assert compute_metrics(log)["event_times_s"] is not None
