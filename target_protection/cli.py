@@ -179,7 +179,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         raise UsageError(f"{out / 'bag'} exists: choose a new --out")
     record = run_swarm(args.scenario, args.param, scenario, args.seed, out, args.rate, args.wall_timeout)
     _write_json(out / "launch.json", record)
-    ros = {key: record.get(key) for key in ("rate", "pids", "tick_stats", "wall_time_s", "messages")}
+    ros = {key: record.get(key) for key in ("rate", "pids", "tick_stats", "cpu", "wall_time_s", "messages")}
     return _report(read_log(out / "bag"), out, args.no_figures, {"ros": ros})
 
 

@@ -111,6 +111,10 @@ def test_swarm_runs_one_process_per_defender_and_leaves_none(tmp_path: Path) -> 
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
     assert record["outcome"] == "timeout"
+    # Lock-step: every Defender worked (CPU > 0) and no process can use more than one core's worth
+    # plus measurement slack (it is single-threaded Python plus the DDS threads).
+    assert set(record["cpu"]) == {*pids, "launcher"}
+    assert all(0.0 < share < 1.5 for share in record["cpu"].values())
     log = read_log(tmp_path / "bag")
     metrics = compute_metrics(log)
     assert metrics["phases"]["phase1"]["duration_s"] > 5.0

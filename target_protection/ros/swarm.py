@@ -11,6 +11,10 @@ Defender loss (scenario ``loss``): the emulator removes a lost Defender's vehicl
 time) and announces it on ``/truth/events`` (``removed:<name>``); on that event the launcher kills the
 Defender's process with SIGKILL, as an abrupt crash, and no longer expects it to run. The others learn
 of the loss only by no longer seeing it.
+
+CPU per process (``cpu`` in the launch record) is measured over the simulated run only — from the
+first ``/clock`` message to the outcome — as the share of one core each child used (user + system
+time from ``/proc/<pid>/stat``), so process start-up (imports, DDS discovery) does not count.
 """
 
 from __future__ import annotations
@@ -40,6 +44,42 @@ from target_protection.io.messages import RclpyTypes
 from target_protection.sim.scenario import Scenario
 
 _GRACE_S = 3.0
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a live process, s (Linux ``/proc``); None once it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # after "pid (comm)": fields 3 … of proc(5)
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuMeter:
+    """Share of one core used by each of a set of processes between :meth:`start` and :meth:`stop`."""
+
+    def __init__(self, pids: dict[str, int]) -> None:
+        self.pids = pids
+        self._start: dict[str, float | None] = {}
+        self._started_wall = 0.0
+
+    @property
+    def started(self) -> bool:
+        return bool(self._start)
+
+    def start(self) -> None:
+        self._started_wall = time.monotonic()
+        self._start = {label: cpu_seconds(pid) for label, pid in self.pids.items()}
+
+    def stop(self) -> dict[str, float | None]:
+        """{label: CPU fraction of one core}; None for a process that ended in between (a lost Defender)."""
+        wall = time.monotonic() - self._started_wall
+        shares: dict[str, float | None] = {}
+        for label, pid in self.pids.items():
+            before, after = self._start.get(label), cpu_seconds(pid)
+            shares[label] = (after - before) / wall if before is not None and after is not None and wall > 0 else None
+        return shares
 
 
 class RecorderNode(Node):  # type: ignore[misc]
@@ -179,11 +219,14 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
                                         "--stats", str(stats_file),
                                         *[arg for item in overrides for arg in ("--param", item)]])
             record["pids"] = children.pids
+            cpu = CpuMeter({**children.pids, "launcher": os.getpid()})
             started = time.monotonic()
             emulator = children.processes["emulator"]
             running = list(scenario.defender_names)
             while recorder.outcome is None and emulator.poll() is None:
                 executor.spin_once(timeout_sec=0.1)
+                if not cpu.started and recorder.now_s > 0.0:
+                    cpu.start()
                 for name, t in recorder.removed:
                     if name in running:
                         running.remove(name)
@@ -192,6 +235,7 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
                 children.check_running(running)
                 if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
                     raise TimeoutError(f"no outcome after {wall_timeout_s} s of wall time")
+            record["cpu"] = cpu.stop() if cpu.started else None
             for _ in range(50):  # the last messages in flight
                 executor.spin_once(timeout_sec=0.02)
             record["outcome"] = recorder.outcome
