@@ -114,15 +114,32 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from target_protection.bench import run_bench
+    if args.ros:
+        from target_protection.ros.swarm_bench import run_ros_bench
 
-    report = run_bench(seed=args.seed)
+        rates = [_finite_rate(item) for item in args.ros.split(",")]
+        report = run_ros_bench(rates, scenario_name=args.scenario, overrides=args.param, seed=args.seed,
+                               out=Path(args.ros_out) if args.ros_out else None)
+    else:
+        from target_protection.bench import run_bench
+
+        report = run_bench(seed=args.seed)
     text = json.dumps(report, indent=2)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text + "\n")
     print(text)
     return 0
+
+
+def _finite_rate(text: str) -> float:
+    try:
+        rate = float(text)
+    except ValueError:
+        raise UsageError(f"--ros: not a rate: {text!r}") from None
+    if not (math.isfinite(rate) and rate > 0.0):
+        raise UsageError(f"--ros: rates must be finite and > 0, got {text!r}")
+    return rate
 
 
 def _report(log: Any, out: Path, no_figures: bool, extra: dict[str, Any] | None = None) -> int:
@@ -257,8 +274,15 @@ def build_parser() -> argparse.ArgumentParser:
     force_arg(p)
     p.set_defaults(handler=cmd_replay)
 
-    p = sub.add_parser("bench", help="timings of the core and the headless simulator, as JSON")
+    p = sub.add_parser("bench", help="timings of the core and the headless simulator, as JSON",
+                       description="Timings of the core and the headless simulator, as JSON. With --ros RATES: "
+                                   "the swarm (one process per Defender) once per rate instead — on-time ticks, "
+                                   "latency, CPU per process, and the highest rate meeting the on-time target "
+                                   "(--scenario and --param apply to --ros only).")
+    scenario_args(p)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ros", metavar="RATES", help="comma-separated swarm rates (sim s per wall s), e.g. 1,2,4")
+    p.add_argument("--ros-out", metavar="DIR", help="keep each --ros run's bag and logs in DIR/rate-R")
     p.add_argument("--out", help="also write the JSON here")
     p.set_defaults(handler=cmd_bench)
     return parser

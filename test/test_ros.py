@@ -148,3 +148,23 @@ def test_params_file_matches_the_defaults(context: Context) -> None:
     path.unlink()
     assert result.returncode == 2
     assert "encirclement.k_omega" in result.stderr
+
+
+def test_ros_bench_reduces_launch_records_to_the_worst_defender() -> None:
+    from target_protection.ros.swarm_bench import highest_on_time_rate, launch_summary
+
+    def record(on_time: tuple[float, float], cpu: tuple[float | None, float]) -> dict[str, object]:
+        stats = {name: {"ticks": 100, "on_time_fraction": f, "latency_median_ms": 1.0 + i, "latency_p99_ms": 5.0 * f}
+                 for i, (name, f) in enumerate(zip(("d1", "d2"), on_time, strict=True))}
+        return {"outcome": "neutralized", "wall_time_s": 10.0, "tick_stats": stats,
+                "cpu": {"d1": cpu[0], "d2": cpu[1], "emulator": 0.3, "launcher": 0.2}}
+
+    row = launch_summary(record((0.995, 0.97), (0.2, 0.1)), ["d1", "d2"])
+    assert row["on_time_fraction_min"] == 0.97 and row["latency_median_ms_max"] == 2.0
+    assert row["latency_p99_ms_max"] == 5.0 * 0.995 and row["defender_cpu_max"] == 0.2
+    assert row["defender_cpu_mean"] == pytest.approx(0.15) and row["emulator_cpu"] == 0.3
+    lost = launch_summary(record((0.995, 0.999), (None, 0.1)), ["d1", "d2"])  # d1's process is gone
+    assert lost["defender_cpu_max"] == lost["defender_cpu_mean"] == 0.1
+    rows = {1.0: lost, 2.0: row, 4.0: launch_summary({"tick_stats": {}}, ["d1", "d2"])}
+    assert highest_on_time_rate(rows) == 1.0
+    assert highest_on_time_rate({2.0: row}) is None
