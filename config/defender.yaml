@@ -9,7 +9,9 @@
       process_std: [0.015, 0.015, 0.1, 0.9, 0.1, 0.0001]
       measurement_std: 0.02
       gate_probability: 0.999
-      lost_after_rejections: 5
+      lost_after_rejections: 3
+      reinit_consistent_fixes: 3
+      max_speed: 1.0
       max_lag_s: 0.5
       future_tolerance_s: 0.001
       zupt_enabled: true
@@ -22,6 +24,8 @@
       measurement_std: 0.02
       gate_probability: 0.999
       lost_after_rejections: 5
+      reinit_consistent_fixes: 4
+      max_speed: 2.0
       max_lag_s: 0.5
       future_tolerance_s: 0.001
       zupt_enabled: false
@@ -29,13 +33,18 @@
       zupt_position_noise_scale: 0.1
       zupt_yaw_rate_std: 0.33
     phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.25, rate_time_constant: 0.5,
-      offset_drift_std: 0.03, measurement_std: 0.02, min_radius: 0.05, gap_guard: 0.05}
+      offset_drift_std: 0.03, measurement_std: 0.02, min_radius: 0.05, gap_guard: 0.05,
+      radial_band: 0.0}
     encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, omega_min: 0.0,
-      omega_max: 3.0, phase_servo_limit: 0.2, height_over_ground: 0.5, height_over_intruder: 0.0}
+      omega_max: 3.0, phase_servo_limit: 0.2, approach_limit: 0.0, separation: 0.0,
+      height_over_ground: 0.5, height_over_intruder: 0.0}
     flocking: {spacing: 0.95, interaction_ratio: 1.2, sigma_epsilon: 0.1, bump_h: 0.2,
       action_a: 5.0, action_b: 5.0, c1_alpha: 5.0, c2_alpha: 1.5, c1_gamma: 2.5, c2_gamma: 1.5,
       max_speed: 1.0, arrival_factor: 1.5, association_gate: 0.2, velocity_gain: 0.4,
-      max_velocity_lead: 0.5, response_time: 0.14, rim_max_turn: 0.7853981633974483}
+      max_velocity_lead: 0.5, response_time: 0.14, rim_max_turn: 0.7853981633974483,
+      rim_rank: false, rim_rank_turn_gain: 1.1}
     neutralization: {shrink_rate: 0.25, r_stop: 0.02}
     mission: {r_detec: 3.5, r_safe: 1.0, detect_scans: 3, detect_window_s: 0.5, zone_hysteresis: 0.3,
       intruder_lost_timeout_s: 2.0, takeoff_tolerance: 0.05}
+    yaw: {enabled: true, field_of_view: 6.283185307179586, fov_margin: 0.26, min_distance: 0.1,
+      search_lead: 1.5, sweep_period_s: 2.0}

@@ -68,12 +68,14 @@ class SensorScan:
 class Command:
     """Set-point for the low-level position controller, in ``odom``.
 
-    position: (3,) m waypoint; velocity: (3,) m/s feed-forward.
+    position: (3,) m waypoint; velocity: (3,) m/s feed-forward; yaw: heading set-point of the body x
+    axis, rad about ``odom`` z (None: no new yaw set-point, the one in effect is kept).
     """
 
     stamp: float
     position: Vector
     velocity: Vector
+    yaw: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,11 +15,18 @@ What each message carries (frames as in :mod:`target_protection.io.topics`; SI u
   bit for bit.
 * **Odometry** (``odom``): pose = own position and orientation in ``<ns>/odom``; twist.linear = own
   velocity **in the body frame** ``<ns>/base_link`` (nav_msgs convention: twist in child_frame_id),
-  twist.angular = 0 (not measured by the core's odometry); covariances 0 (unknown).
+  twist.angular = 0 (not measured by the core's odometry); covariances 0 (unknown). Decoded, it is a
+  :class:`WireOdometry`, which keeps the quaternion and body velocity it came from and re-encodes to
+  them exactly (a rotation matrix does not survive a float round trip through a quaternion, nor a
+  velocity one through the body frame). The simulator's odometry is made the same way
+  (:func:`odometry_from_wire`), and for its gravity-aligned frames that decoding is the bag reader's
+  bit for bit, so a recorded run replays to exactly what its brains saw, whatever their headings.
 * **Scan**: the three sensing topics of one scan carry its capture stamp. ``sensing/friendlies`` is
   published for every scan (an empty PoseArray when no friendly is seen: it marks the scan);
   ``sensing/target_ground`` and ``sensing/intruder`` only when sensed. Poses' orientation = identity.
-* **Command**: cmd/position = waypoint (orientation identity: the core commands no yaw),
+* **Command**: cmd/position = waypoint, orientation = yaw quaternion of the yaw set-point in
+  ``<ns>/odom``, or all zeros when the command carries none (no new heading: the controller keeps the
+  one in effect; an all-zero quaternion is no rotation, so it cannot be mistaken for a heading);
   cmd/velocity = feed-forward velocity in ``<ns>/odom`` (angular 0).
 * **Target estimate** (nav_msgs/Odometry, frame ``<ns>/odom``, child ``<ns>/<target>``): pose
   position = (x̂, ŷ, ẑ_g); orientation = yaw quaternion of θ̂; twist.linear.x = v̂ (forward, in the
@@ -44,8 +51,8 @@ What each message carries (frames as in :mod:`target_protection.io.topics`; SI u
   ``p_odom = Rz(yaw) p_world + t``); events as JSON strings; ``/clock`` as rosgraph_msgs/Clock.
 
 Quaternions: :func:`quaternion_from_rotation` (Shepperd) and :func:`rotation_from_quaternion` (the
-standard formula, normalising) round-trip the identity exactly, so a gravity-aligned odometry frame
-aligned with the body (the simulator without drift) survives a bag bit for bit.
+standard formula, normalising) round-trip the identity exactly; other rotations to within rounding
+(hence :class:`WireOdometry`).
 """
 
 from __future__ import annotations
@@ -54,6 +61,7 @@ import functools
 import importlib
 import json
 import math
+from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -195,6 +203,8 @@ Quat = tuple[float, float, float, float]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 IDENTITY: Quat = (0.0, 0.0, 0.0, 1.0)
 ZERO36: tuple[float, ...] = (0.0,) * 36
+NO_ORIENTATION: Quat = (0.0, 0.0, 0.0, 0.0)
+"""cmd/position orientation of a command without a yaw set-point."""
 
 
 class OdometryContent(NamedTuple):
@@ -256,8 +266,50 @@ def as_vec3(v: Any) -> Vec3:
     return float(x), float(y), float(z)
 
 
+@dataclass(frozen=True, slots=True)
+class WireOdometry(Odometry):
+    """:class:`Odometry` decoded from the numbers a nav_msgs/Odometry carries, which it keeps:
+    ``orientation`` (x, y, z, w) and ``body_velocity`` (m/s, ``<ns>/base_link``).
+    :func:`odometry_content` re-encodes it to exactly those (see the module doc)."""
+
+    orientation: Quat
+    body_velocity: Vec3
+
+
+def odometry_from_wire(stamp: float, position: FloatArray, orientation: Quat, body_velocity: Vec3) -> WireOdometry:
+    """Decode odometry numbers: rotation = :func:`rotation_from_quaternion` (normalising), velocity =
+    R · body velocity, in plain floats. The rotation is the bag reader's (``rotation_from_quaternion`` on
+    columns: the same operations in the same order) bit for bit; so is the velocity of its
+    ``einsum("kij,kj->ki")`` for a gravity-aligned (yaw-only) quaternion, where one of the three products
+    of each row is a zero and the summation order cannot matter (other rotations: to rounding).
+    ``position`` (3,) m is kept as given. ValueError for a zero or non-finite quaternion."""
+    qx, qy, qz, qw = orientation
+    n = qx * qx + qy * qy + qz * qz + qw * qw
+    if not (math.isfinite(n) and n > 0.0):
+        raise ValueError("quaternion must be finite and non-zero")
+    s = 2.0 / n
+    r00 = 1.0 - s * (qy * qy + qz * qz)
+    r01 = s * (qx * qy - qz * qw)
+    r02 = s * (qx * qz + qy * qw)
+    r10 = s * (qx * qy + qz * qw)
+    r11 = 1.0 - s * (qx * qx + qz * qz)
+    r12 = s * (qy * qz - qx * qw)
+    r20 = s * (qx * qz - qy * qw)
+    r21 = s * (qy * qz + qx * qw)
+    r22 = 1.0 - s * (qx * qx + qy * qy)
+    bx, by, bz = body_velocity
+    velocity = np.array((r00 * bx + r01 * by + r02 * bz, r10 * bx + r11 * by + r12 * bz,
+                         r20 * bx + r21 * by + r22 * bz))
+    rotation = np.array((r00, r01, r02, r10, r11, r12, r20, r21, r22)).reshape(3, 3)  # flat: half the cost
+    return WireOdometry(stamp, position, rotation, velocity, orientation, body_velocity)
+
+
 def odometry_content(odometry: Odometry) -> OdometryContent:
-    """Own odometry: pose in odom, twist.linear = velocity in the body frame (Rᵀ v)."""
+    """Own odometry: pose in odom, twist.linear = velocity in the body frame (Rᵀ v); a
+    :class:`WireOdometry` as the numbers it was decoded from."""
+    if isinstance(odometry, WireOdometry):
+        return OdometryContent(odometry.stamp, as_vec3(odometry.position), odometry.orientation, ZERO36,
+                               odometry.body_velocity, ZERO3, ZERO36)
     R = np.asarray(odometry.rotation, dtype=float)
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
     vx, vy, vz = as_vec3(odometry.velocity)
@@ -286,8 +338,10 @@ def moving_point_content(t: float, position: Any, velocity: Any) -> OdometryCont
 
 
 def command_contents(command: Command) -> tuple[PoseContent, TwistContent]:
-    """(cmd/position, cmd/velocity): the waypoint (identity orientation) and the feed-forward velocity."""
-    return (PoseContent(command.stamp, as_vec3(command.position), IDENTITY),
+    """(cmd/position, cmd/velocity): the waypoint with the yaw set-point's quaternion (all zeros
+    without one) and the feed-forward velocity."""
+    orientation = NO_ORIENTATION if command.yaw is None else yaw_quaternion(command.yaw)
+    return (PoseContent(command.stamp, as_vec3(command.position), orientation),
             TwistContent(command.stamp, as_vec3(command.velocity), ZERO3))
 
 
@@ -482,15 +536,13 @@ def _xyz(v: Any) -> FloatArray:
     return np.array((float(v.x), float(v.y), float(v.z)))
 
 
-def _rotation(q: Any) -> FloatArray:
-    return rotation_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w))
-
-
-def to_odometry(message: Any) -> Odometry:
-    """Core :class:`Odometry` of a nav_msgs/Odometry (twist read in the body frame)."""
-    R = _rotation(message.pose.pose.orientation)
-    return Odometry(stamp=stamp_of(message), position=_xyz(message.pose.pose.position), rotation=R,
-                    velocity=R @ _xyz(message.twist.twist.linear))
+def to_odometry(message: Any) -> WireOdometry:
+    """Core odometry of a nav_msgs/Odometry (twist read in the body frame; :func:`odometry_from_wire`).
+    ValueError for a zero or non-finite orientation."""
+    q = message.pose.pose.orientation
+    v = message.twist.twist.linear
+    return odometry_from_wire(stamp_of(message), _xyz(message.pose.pose.position),
+                              (float(q.x), float(q.y), float(q.z), float(q.w)), (float(v.x), float(v.y), float(v.z)))
 
 
 def to_scan(stamp: float, target_ground: Any | None, intruder: Any | None, friendlies: Any | None) -> SensorScan:
@@ -503,9 +555,14 @@ def to_scan(stamp: float, target_ground: Any | None, intruder: Any | None, frien
 
 
 def to_command(position: Any, velocity: Any) -> Command:
-    """Core :class:`Command` of (cmd/position, cmd/velocity); the stamp is the waypoint's."""
+    """Core :class:`Command` of (cmd/position, cmd/velocity); the stamp is the waypoint's. The yaw
+    set-point is the orientation's yaw; None for an all-zero (or non-finite) orientation."""
+    q = position.pose.orientation
+    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
+    norm = x * x + y * y + z * z + w * w
+    yaw = float(yaw_from_quaternion(x, y, z, w)) if math.isfinite(norm) and norm > 0.0 else None
     return Command(stamp=stamp_of(position), position=_xyz(position.pose.position),
-                   velocity=_xyz(velocity.twist.linear))
+                   velocity=_xyz(velocity.twist.linear), yaw=yaw)
 
 
 def to_estimate(message: Any) -> TargetEstimate:

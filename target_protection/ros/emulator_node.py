@@ -4,7 +4,9 @@ It runs :class:`~target_protection.sim.world.World`, publishes ``/clock`` (the e
 clock: a wall timer paces it at ``rate`` sim seconds per wall second), every Defender's ``odom`` and
 ``sensing/*`` (sensor-data QoS), the ground truth on ``/truth/*`` (for recording and metrics only;
 no Defender subscribes to it) and a ``/truth/markers`` MarkerArray of the scene for RViz/Foxglove,
-and consumes every Defender's ``cmd/position`` + ``cmd/velocity``.
+and consumes every Defender's ``cmd/position`` + ``cmd/velocity``: the waypoint, its orientation's
+yaw as the heading set-point (an all-zero orientation keeps the heading in effect) and the
+feed-forward velocity. Odometry carries each body's current heading.
 
 Tick k at sim time t: step the world with the commands stamped t that have arrived (a Defender
 whose command is late holds its previous one, and the tick counts as *late*), then publish the new
@@ -188,9 +190,8 @@ class EmulatorNode(Node):  # type: ignore[misc]
             out, i = self._out[name], index[name]
             odometry = world.odometry(name)
             transform = truth.odom_from_world[i]
-            yaw = float(np.arctan2(odometry.rotation[1, 0], odometry.rotation[0, 0]) - transform[3])
-            out[topics.TRUTH_POSE.name].publish(
-                m.pose_stamped(msgconv.pose_content(t, truth.defender_positions[i], yaw), "world"))
+            out[topics.TRUTH_POSE.name].publish(m.pose_stamped(
+                msgconv.pose_content(t, truth.defender_positions[i], float(truth.defender_yaws[i])), "world"))
             out[topics.TRUTH_ODOM_FROM_WORLD.name].publish(m.transform_stamped(
                 msgconv.transform_content(t, transform), topics.frame("{ns}/odom", name), "world"))
             # Scans before odometry, friendlies last: the Defender then steps this tick with this tick's scan.

@@ -9,10 +9,11 @@ so the reported pose stays continuous while later motion is reported rotated.
 
 **Scanner.** One scan at ``rate_hz`` holds Target 1's tracked point, Target 2 (when it exists and is
 within range and field of view) and the other active Defenders (unlabelled, shuffled), each as a
-body-frame vector with zero-mean Gaussian noise σ per axis. Body frame = the Defender's held
-start yaw. Degradations, each per measurement: dropout, outliers (displaced 1–2 m in a uniform
-random 3D direction), range limit (3D distance) and horizontal field of view (bearing in the body
-frame), and delivery latency (the stamp stays the capture time).
+body-frame vector with zero-mean Gaussian noise σ per axis. Body frame = the Defender's heading at
+the capture instant (gravity-aligned, x along its current yaw). Degradations, each per measurement:
+dropout, outliers (displaced 1–2 m in a uniform random 3D direction), range limit (3D distance) and
+horizontal field of view (bearing from the current body x axis), and delivery latency (the stamp
+stays the capture time).
 
 **Spoofing** (``sensors.spoof``, scenario ``spoof``): fake reports injected into the scans of chosen
 Defenders, after the degradations (a spoofer's emission is neither dropped nor cut by the field of
@@ -252,7 +253,7 @@ class RelativeSensor:
         """Build one scan from true world-frame relative vectors (object − self), m.
 
         ``relative_world`` rows: Target 1, then Target 2 if ``has_intruder``, then the other active
-        Defenders; (cos_yaw, sin_yaw) of the Defender's body yaw in ``world``.
+        Defenders; (cos_yaw, sin_yaw) of the Defender's body yaw in ``world`` at capture.
         """
         p = self._params
         m = len(relative_world)

@@ -11,10 +11,15 @@ A headless runner drives it tick by tick::
         world.step(commands)                     # advance by dt; a missing command holds the last
 
 Order inside :meth:`World.step`: each active Defender's command enters its delay line and the set-point in
-effect is converted to ``world`` with the **current** odom→world transform (with drift the vehicle tracks
-in its drifted frame, as a VIO-based controller does) and tracked; odometry frames drift; Target 1 moves;
-Target 2 moves toward Target 1's pre-step position. Then, at the new time: removals (``loss``), Target 2's
-appearance, events, the outcome (interception is checked before the breach), and scan captures.
+effect (position and yaw) is converted to ``world`` with the **current** odom→world transform (with drift
+the vehicle tracks in its drifted frame, as a VIO-based controller does) and tracked; odometry frames drift;
+Target 1 moves; Target 2 moves toward Target 1's pre-step position. Then, at the new time: removals
+(``loss``), Target 2's appearance, events, the outcome (interception is checked before the breach), and scan
+captures, each in the Defender's body frame of that instant (its current heading).
+
+Odometry is made the way a driver publishes it: position, the yaw quaternion of the body in ``odom`` and
+the body-frame velocity, decoded by :func:`~target_protection.io.messages.odometry_from_wire`, so that a
+bag of a run holds exactly what the brains saw.
 
 Randomness: one Generator per (purpose, index) from ``SeedSequence(seed, spawn_key=(purpose, index))``, so
 the same scenario and seed give bit-identical runs, each Defender has its own noise stream, and neither the
@@ -33,6 +38,7 @@ from numpy.typing import NDArray
 
 from target_protection.core.types import Command, Odometry, SensorScan
 from target_protection.core.validation import ParameterError
+from target_protection.io.messages import odometry_from_wire
 from target_protection.sim.scenario import SIM_DT, Scenario
 from target_protection.sim.sensors import OdometryFrame, RelativeSensor
 from target_protection.sim.targets import GroundTarget, Intruder, IntruderMode
@@ -73,7 +79,8 @@ class WorldTruth:
 
     ground_*: Target 1's tracked point (marker, ``marker_height`` above the ground) (3,), heading rad,
     forward speed m/s, yaw rate rad/s, velocity (3,). intruder_*: Target 2 (3,), NaN while absent.
-    defender_*: (n, 3) rows in ``Scenario.defender_names`` order, NaN once removed. odom_from_world (n, 4):
+    defender_*: (n, 3) rows in ``Scenario.defender_names`` order, NaN once removed; defender_yaws (n,):
+    each body's heading (rad, in ``world``), NaN once removed. odom_from_world (n, 4):
     rows (tx, ty, tz, yaw) with ``p_odom = Rz(yaw) p_world + t`` for each Defender's odom frame as its
     odometry defines it now (see :func:`~target_protection.analysis.runlog.world_to_odom`).
     intercepted_by: the Defender that caught Target 2.
@@ -91,6 +98,7 @@ class WorldTruth:
     intruder_mode: str | None
     defender_positions: FloatArray
     defender_velocities: FloatArray
+    defender_yaws: FloatArray
     odom_from_world: FloatArray
     intercepted_by: str | None
 
@@ -98,34 +106,21 @@ class WorldTruth:
 class _Defender:
     """One Defender's plant, frame, scanner and bookkeeping."""
 
-    __slots__ = ("active", "cos_yaw", "frame", "index", "last_command", "last_setpoint", "name", "rotation",
-                 "rotation_yaw", "scan_offset", "sensor", "sin_yaw", "vehicle", "yaw")
+    __slots__ = ("active", "frame", "index", "last_command", "last_setpoint", "last_yaw", "name", "scan_offset",
+                 "sensor", "vehicle")
 
-    def __init__(self, name: str, index: int, vehicle: Vehicle, yaw: float, frame: OdometryFrame,
-                 sensor: RelativeSensor, scan_offset: int) -> None:
+    def __init__(self, name: str, index: int, vehicle: Vehicle, frame: OdometryFrame, sensor: RelativeSensor,
+                 scan_offset: int) -> None:
         self.name = name
         self.index = index
-        self.vehicle = vehicle
-        self.yaw = yaw  # body yaw in world, held (rad)
-        self.cos_yaw, self.sin_yaw = math.cos(yaw), math.sin(yaw)
+        self.vehicle = vehicle  # its yaw is the body's heading in world
         self.frame = frame
         self.sensor = sensor
         self.scan_offset = scan_offset
         self.active = True
         self.last_command: Command | None = None
         self.last_setpoint: Setpoint | None = None
-        self.rotation_yaw = math.nan
-        self.rotation: FloatArray = np.eye(3)
-
-    def body_to_odom(self) -> FloatArray:
-        """Body→odom rotation (read-only, cached while the frame's yaw is unchanged)."""
-        yaw = self.yaw + self.frame.yaw
-        if yaw != self.rotation_yaw:
-            c, s = math.cos(yaw), math.sin(yaw)
-            rotation = np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
-            rotation.flags.writeable = False
-            self.rotation, self.rotation_yaw = rotation, yaw
-        return self.rotation
+        self.last_yaw: float | None = None  # yaw set-point (odom) of the last command; None: none given
 
 
 SIM_RATE_HZ = round(1.0 / SIM_DT)
@@ -184,8 +179,8 @@ class World:
                                     stream(seed, Purpose.SENSOR_DEGRADATION, i),
                                     stream(seed, Purpose.SENSOR_SHUFFLE, i),
                                     stream(seed, Purpose.SPOOF, i) if name in victims else None)
-            vehicle = Vehicle(scenario.vehicle, SIM_DT, (x, y, 0.0))
-            self._defenders.append(_Defender(name, i, vehicle, yaw, frame, sensor, int(offsets[i])))
+            vehicle = Vehicle(scenario.vehicle, SIM_DT, (x, y, 0.0), yaw=yaw)
+            self._defenders.append(_Defender(name, i, vehicle, frame, sensor, int(offsets[i])))
         self._by_name = {d.name: d for d in self._defenders}
         self._active: list[_Defender] = list(self._defenders)
         self._pending: dict[int, list[tuple[_Defender, SensorScan]]] = {}
@@ -208,11 +203,16 @@ class World:
         return defender
 
     def odometry(self, name: str) -> Odometry:
-        """Defender ``name``'s pose and velocity in its own odom frame at :attr:`t`."""
+        """Defender ``name``'s pose and velocity in its own odom frame at :attr:`t` (a
+        :class:`~target_protection.io.messages.WireOdometry`: see the module doc)."""
         d = self._defender(name)
         v, f = d.vehicle, d.frame
-        return Odometry(stamp=self.t, position=np.array(f.to_odom(v.x, v.y, v.z)), rotation=d.body_to_odom(),
-                        velocity=np.array(f.rotate_to_odom(v.vx, v.vy, v.vz)))
+        yaw = math.remainder(v.yaw + f.yaw, math.tau)  # body heading in odom; in [−π, π], so w ≥ 0
+        c, s = math.cos(yaw), math.sin(yaw)
+        vx, vy, vz = f.rotate_to_odom(v.vx, v.vy, v.vz)
+        return odometry_from_wire(self.t, np.array(f.to_odom(v.x, v.y, v.z)),
+                                  (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)),
+                                  (c * vx + s * vy, c * vy - s * vx, vz))
 
     def scans(self, name: str) -> list[SensorScan]:
         """Scans delivered to ``name`` at this tick (capture stamps may be earlier with latency)."""
@@ -252,11 +252,16 @@ class World:
             if command is not d.last_command:
                 updates.append((d, command, self._setpoint(name, command)))
         for d, command, setpoint in updates:
-            d.last_command, d.last_setpoint = command, setpoint
+            d.last_command, d.last_setpoint, d.last_yaw = command, setpoint, command.yaw
         for d in self._active:
-            in_effect = d.vehicle.delay(d.last_setpoint if d.name in commands else None)
+            commanded = d.name in commands
+            vehicle = d.vehicle
+            in_effect = vehicle.delay(d.last_setpoint if commanded else None)
             if in_effect is not None:
-                d.vehicle.advance(*d.frame.setpoint_to_world(in_effect))
+                vehicle.advance(*d.frame.setpoint_to_world(in_effect))
+            yaw = vehicle.delay_yaw(d.last_yaw if commanded else None)
+            if yaw is not None:
+                vehicle.advance_yaw(yaw - d.frame.yaw)  # odom → world heading
             if self._drift:
                 d.frame.drift(d.vehicle.x, d.vehicle.y, d.vehicle.z)
         g = self.ground
@@ -279,6 +284,8 @@ class World:
         values = (*command.position.tolist(), *command.velocity.tolist())
         if len(values) != 6 or not all(math.isfinite(v) for v in values):
             raise ValueError(f"command of {name} must hold finite (3,) position and velocity, got {command!r}")
+        if command.yaw is not None and not math.isfinite(command.yaw):
+            raise ValueError(f"command of {name} must hold a finite yaw or None, got {command.yaw!r}")
         return values
 
     def _after_tick(self) -> None:
@@ -344,7 +351,8 @@ class World:
             for d in scanning:
                 own = first + self._active.index(d)
                 relative = world[rows != own] - world[own]
-                scan = d.sensor.capture(self.t, relative, d.cos_yaw, d.sin_yaw, intruder is not None)
+                yaw = d.vehicle.yaw
+                scan = d.sensor.capture(self.t, relative, math.cos(yaw), math.sin(yaw), intruder is not None)
                 delay = d.sensor.delivery_delay_ticks()
                 if delay == 0:
                     delivered.setdefault(d.name, []).append(scan)
@@ -377,10 +385,10 @@ class World:
         g = self.ground
         nan = math.nan
         # Two array constructions in all, the fields are views: the runner reads the truth every tick.
-        rows = [(nan,) * 10] * len(self._defenders)
+        rows = [(nan,) * 11] * len(self._defenders)
         for d in self._active:
             v, f = d.vehicle, d.frame
-            rows[d.index] = (v.x, v.y, v.z, v.vx, v.vy, v.vz, f.tx, f.ty, f.tz, f.yaw)
+            rows[d.index] = (v.x, v.y, v.z, v.vx, v.vy, v.vz, f.tx, f.ty, f.tz, f.yaw, v.yaw)
         defenders = np.array(rows)
         intruder = self.intruder
         c, s = math.cos(g.heading), math.sin(g.heading)
@@ -404,6 +412,7 @@ class World:
             intruder_mode=None if intruder is None else intruder.mode.value,
             defender_positions=defenders[:, 0:3],
             defender_velocities=defenders[:, 3:6],
+            defender_yaws=defenders[:, 10],
             odom_from_world=defenders[:, 6:10],
             intercepted_by=self.intercepted_by,
         )
