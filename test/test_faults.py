@@ -19,7 +19,9 @@ from target_protection.analysis.metrics import (
     settling_time,
 )
 from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate
-from target_protection.core.types import Phase
+from target_protection.core.brain import DefenderBrain
+from target_protection.core.params import DefenderParams
+from target_protection.core.types import Odometry, Phase
 from target_protection.core.validation import ParameterError
 from target_protection.sim.runner import run
 from target_protection.sim.scenario import Scenario, load_scenario
@@ -194,26 +196,140 @@ def _spoof_run(overrides: dict[str, object]) -> tuple[RunLog, dict[str, dict[str
 
 
 def test_spoofed_target_2_single_and_bursts_never_leave_phase_1_and_the_stream_is_gated() -> None:
+    """The ghost stream is gated and never restarts Target 1's track, which stays on the target (before,
+    two ghosts in a hold's exit window restarted it at 1.5–17 m/s and it re-initialized onto ghosts)."""
     log, injected = _spoof_run({})
     assert all(counts == {"intruder": 5, "target_ground": 30} for counts in injected.values())
     assert {tr["to"] for tr in log.transitions} == {"PHASE1"}  # takeoff only: never pulled away
     assert (log.phase[log.t > 5.0] == PHASE_CODE[Phase.PHASE1]).all()
     metrics = compute_metrics(log)
-    gated = {name: counts.get("gated", 0) for name, counts in metrics["rejected_inputs"].items()}
+    rejected = metrics["rejected_inputs"]
+    gated = {name: counts.get("target_ground.gated", 0) for name, counts in rejected.items()}
     assert all(count >= 15 for count in gated.values())  # most of the 30 ghosts of each, at least
-    assert metrics["rejected_inputs_total"]["gated"] == sum(gated.values())
+    assert metrics["rejected_inputs_total"]["target_ground.gated"] == sum(gated.values())
+    assert all(counts.get("target_ground.reinitialized", 0) == 0 for counts in rejected.values())
+    assert all(rmse < 0.03 for rmse in metrics["phases"]["phase1"]["target_rmse_m"].values())
+    # The fake Target 2 reports (no real one here) reach the Target 2 filter's own, namespaced counters.
+    assert all(counts["intruder.initialized"] == 1 for counts in rejected.values())
     assert metrics["respacing_time_s"] is None  # no loss
     # The same schedule without the stream: (almost) nothing gated, so the counts are the ghosts'.
     clean, _ = _spoof_run({"sensors.spoof.ground_stream_s": None})
-    assert compute_metrics(clean)["rejected_inputs_total"].get("gated", 0) <= 5
+    assert compute_metrics(clean)["rejected_inputs_total"].get("target_ground.gated", 0) <= 5
 
 
 def test_a_burst_as_long_as_the_persistence_does_pull_the_swarm_away() -> None:
+    """With no Target 2 track to gate them (no real attacker seen yet), 3 agreeing fake reports are a
+    first detection: the first starts the track, the next two agree with it."""
     log, _ = _spoof_run({"sensors.spoof.intruder_starts_s": [10.0], "sensors.spoof.intruder_scans": [3],
                          "sensors.spoof.ground_stream_s": None})
     detections = [tr for tr in log.transitions if tr["cause"] == "attack:intruder_detected"]
     assert sorted(tr["defender"] for tr in detections) == sorted(log.defenders)  # each once
     assert all(10.0 <= tr["t"] <= 10.4 for tr in detections)  # at its third fake scan
+
+
+def test_bursts_against_the_real_attackers_track_never_pull_and_the_attack_is_still_detected() -> None:
+    """Once the real attacker is tracked (it appears 6 m out at 10 s), two 6-scan bursts of fakes (twice the
+    persistence) are gated by its track and never move the swarm; the real attack is detected within SPEC
+    §9's 0.6 s."""
+    scenario = load_scenario("spoof", {"duration_s": 29.0, "intruder.attack_start_s": 10.0,
+                                       "sensors.spoof.intruder_starts_s": [11.0, 14.0],
+                                       "sensors.spoof.intruder_scans": [6, 6], "sensors.spoof.ground_stream_s": None})
+    metrics = compute_metrics(run(scenario, 4).log)
+    assert metrics["event_times_s"]["detection"] > 16.0
+    assert 0.0 <= metrics["detection_latency_s"] <= 0.6
+    assert all(counts["intruder.gated"] >= 12 for counts in metrics["rejected_inputs"].values())
+
+
+def _brain_in_phase1() -> tuple[DefenderBrain, float]:
+    """d1's brain after 2 s of ``paper`` (its own loop), and the last tick's time (s)."""
+    world = World(load_scenario("paper", {"intruder.enabled": False}), 2)
+    brain = DefenderBrain(world.scenario.defender)
+    for _ in range(200):
+        brain.on_odometry(world.odometry("d1"))
+        for scan in world.scans("d1"):
+            brain.on_scan(scan)
+        command = brain.step(world.t)
+        world.step({"d1": command} if command is not None else {})
+    return brain, world.t - world.dt
+
+
+def test_a_step_at_an_impossible_time_is_counted_and_returns_the_last_command() -> None:
+    """step(inf) raised ValueError and step(1e300) OverflowError; a time that is not finite or more than
+    MAX_ODOMETRY_GAP_S from the last odometry stamp now changes nothing and returns the last command."""
+    brain, t = _brain_in_phase1()
+    last = brain.step(t)
+    assert last is not None
+    def state() -> tuple[object, ...]:
+        mean = brain.ground.mean()
+        return (brain.ground.time, brain.intruder.time, *mean.position.tolist(), mean.heading, mean.speed,
+                brain.phase, brain.gap_filter.gaps)
+
+    before = state()
+    for bad in (math.inf, -math.inf, math.nan, 1e300, t + 1.5, t - 1.5):
+        assert brain.step(bad) is last
+    assert state() == before
+    counts = brain.rejections()
+    assert counts["step_non_finite_time"] == 3 and counts["step_time_jump"] == 3
+    command = brain.step(t + 0.5)  # within the gap: a real tick
+    assert command is not None and command.stamp == t + 0.5 and brain.ground.time == t + 0.5
+    assert DefenderBrain(DefenderParams()).step(math.inf) is None  # no odometry yet: nothing to return
+
+
+def test_rejections_namespace_every_filters_counters() -> None:
+    brain, _ = _brain_in_phase1()
+    brain.ground.counters.add("gated", 2)
+    brain.intruder.counters.add("gated", 3)
+    brain.counters.add("scan_too_old")
+    counts = brain.rejections()
+    assert counts["target_ground.gated"] == 2 and counts["intruder.gated"] == 3 and counts["scan_too_old"] == 1
+    assert counts["target_ground.initialized"] == 1 and "gated" not in counts
+    expected = sum(c.counts.get(k, 0) for c in (brain.counters, brain.ground.counters, brain.intruder.counters,
+                                                 brain.gap_filter.counters, brain.flocking.counters)
+                   for k in c.counts)
+    assert sum(counts.values()) == expected
+
+
+@pytest.mark.skipif(os.environ.get("TP_SKIP_ROS") == "1", reason="ROS tests disabled")
+def test_defender_node_republishes_the_last_command_at_a_refused_odometry_stamp() -> None:
+    """A refused odometry sample (out of order, a far time jump) steps nothing, but the node still answers it
+    with the last set-point at its stamp (a lock-stepped emulator waits for one per sample)."""
+    pytest.importorskip("rclpy")
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    import rclpy
+    from rclpy.context import Context
+
+    from target_protection.io import messages as msgconv
+    from target_protection.ros.defender_node import DefenderNode
+
+    context = Context()
+    rclpy.init(context=context, domain_id=1 + os.getpid() % 100)  # no discovery needed: direct calls
+    try:
+        node = DefenderNode("d1", context=context)
+        published: list[tuple[str, object]] = []
+        for topic in ("cmd/position", "cmd/velocity"):
+            node._pub[topic] = type("Recorder", (), {"publish": lambda self, m, k=topic: published.append((k, m))})()
+        steps: list[float] = []
+        step = node.brain.step
+        node.brain.step = lambda t: steps.append(t) or step(t)
+        messages = msgconv.Messages(msgconv.RclpyTypes())
+        rotation, position = np.eye(3), np.array([0.2, -0.3, 0.0])
+
+        def feed(t: float) -> None:
+            odometry = Odometry(t, position, rotation, np.zeros(3))
+            node._on_odometry(messages.odometry(odometry, "d1/odom", "d1/base_link"))
+
+        for t in (1.0, 1.01, 1.005, 1.02, 5.0, 1.03):
+            feed(t)
+        assert steps == [1.0, 1.01, 1.02, 1.03]
+        assert node.brain.counters["odometry_out_of_order"] == 1 and node.brain.counters["odometry_time_jump"] == 1
+        commands = [msgconv.to_command(p, v) for (_, p), (_, v) in zip(published[::2], published[1::2], strict=True)]
+        assert [c.stamp for c in commands] == [pytest.approx(t) for t in (1.0, 1.01, 1.005, 1.02, 5.0, 1.03)]
+        for republished, last in ((commands[2], commands[1]), (commands[4], commands[3])):
+            np.testing.assert_allclose(republished.position, last.position, atol=1e-12)
+            np.testing.assert_allclose(republished.velocity, last.velocity, atol=1e-12)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
 
 
 # ------------------------------------------------------------------------------------------ degraded sensing

@@ -12,6 +12,7 @@ import pytest
 from scipy.linalg import expm
 from scipy.stats import chi2
 
+from target_protection.core import liekf as liekf_module
 from target_protection.core.liekf import TargetLIEKF, UpdateResult, discretize, error_state, nees
 from target_protection.core.params import DefenderParams, TargetFilterParams
 from target_protection.core.se2 import exp_se2, wrap_angle
@@ -258,10 +259,11 @@ def test_one_step_over_an_interval_equals_the_composed_ticks(coupled: bool) -> N
         np.testing.assert_allclose(Phi_total @ P0 @ Phi_total.T + Q_total, P, rtol=0, atol=1e-12 * np.abs(P).max())
 
 
-def test_lazy_covariance_equals_propagation_at_every_tick() -> None:
-    """A filter whose covariance is read at every tick (propagated tick by tick) and one read only after
-    its updates (one step per interval) stay the same filter, through stops (held model), restarts
-    and late measurements: estimates after every update agree to 1e-10."""
+def test_reading_the_covariance_never_changes_the_filter() -> None:
+    """A filter whose covariance is read at every tick (a node publishing it) and one read only after
+    its updates stay the same filter bit for bit, through stops (held model), restarts and late
+    measurements (the lazy propagation always starts from the last written covariance; one step over
+    an interval equals composed ticks mathematically: test above)."""
     rng = np.random.default_rng(22)
     truth = unicycle_truth(rng, 40.0)
     eager, lazy = TargetLIEKF(PARAMS), TargetLIEKF(PARAMS)
@@ -278,22 +280,22 @@ def test_lazy_covariance_equals_propagation_at_every_tick() -> None:
         for captured in arrivals.get(k, []):
             results = [liekf.update(truth[captured, 0], fixes[captured], N_ISO) for liekf in (eager, lazy)]
             assert results[0].accepted == results[1].accepted
-            assert results[0].nis == pytest.approx(results[1].nis, rel=1e-9, nan_ok=True)
-            assert_same_estimate(lazy.estimate(), eager.estimate(), tol=1e-10)
+            assert results[0].nis == results[1].nis or (math.isnan(results[0].nis) and math.isnan(results[1].nis))
+            assert_same_estimate(lazy.estimate(), eager.estimate(), tol=0.0)
             held += lazy.estimate().stopped
             late += captured < k
         # The mean-only view between updates (the lazy filter's covariance is not touched here).
         mean, reference = lazy.mean(), eager.estimate()
         assert mean.stamp == reference.stamp and mean.stopped == reference.stopped
-        np.testing.assert_allclose(mean.position, reference.position, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(mean.position, reference.position, rtol=0, atol=0)
         np.testing.assert_allclose((mean.heading, mean.yaw_rate, mean.speed),
-                                   (reference.heading, reference.yaw_rate, reference.speed), rtol=0, atol=1e-10)
-        np.testing.assert_allclose(mean.velocity_xy, reference.velocity_xy, rtol=0, atol=1e-10)
+                                   (reference.heading, reference.yaw_rate, reference.speed), rtol=0, atol=0)
+        np.testing.assert_allclose(mean.velocity_xy, reference.velocity_xy, rtol=0, atol=0)
     assert held > 10 and late > 50  # the run exercises the held model and the re-application of history
     assert eager.counters.counts == lazy.counters.counts
     lazy.predict(lazy.time + 0.37)
     eager.predict(eager.time + 0.37)
-    assert_same_estimate(lazy.estimate(), eager.estimate(), tol=1e-10)  # a read between updates
+    assert_same_estimate(lazy.estimate(), eager.estimate(), tol=0.0)  # a read between updates
     mean, estimate = lazy.mean(), lazy.estimate()
     np.testing.assert_array_equal(mean.position, estimate.position)
     assert (mean.stamp, mean.heading, mean.yaw_rate, mean.speed, mean.stopped) == (
@@ -444,11 +446,24 @@ def test_heading_is_reacquired_after_turning_in_place(pin: float) -> None:
         assert_reacquired(truth, log, 1000)
 
 
-def test_delayed_measurements_give_the_in_order_result() -> None:
-    """Out-of-order delivery within max_lag (stamps kept) ends in the in-order estimate to 1e-9."""
+def ghost(rng: np.random.Generator, point: np.ndarray) -> np.ndarray:
+    """A report 1–2 m from ``point`` in a uniformly random direction (SPEC §7 outliers, spoofed ghosts):
+    3D for a (3,) point, horizontal for a (2,) one."""
+    direction = rng.standard_normal(len(point))
+    return point + direction * (rng.uniform(1.0, 2.0) / np.linalg.norm(direction))
+
+
+@pytest.mark.parametrize("hostile", [False, True])
+def test_delayed_measurements_give_the_in_order_result(hostile: bool) -> None:
+    """Out-of-order delivery within max_lag (stamps kept) ends in the in-order estimate to 1e-9 — also
+    with 15 % outliers and a 1 m jump of the target at 15 s (gated runs, a lost-track restart and
+    robust hold exits are all rolled back and re-applied)."""
     rng = np.random.default_rng(6)
     truth = unicycle_truth(rng, 30.0)
     fixes = [(row[0], row[[1, 2, 6]] + rng.normal(0.0, SIGMA, 3)) for row in truth[::10]]
+    if hostile:
+        fixes = [(stamp, y + np.array([1.0, 0.0, 0.0]) if stamp >= 15.0 else y) for stamp, y in fixes]
+        fixes = [(stamp, ghost(rng, y) if rng.random() < 0.15 else y) for stamp, y in fixes]
     delays = rng.uniform(0.0, 0.45, len(fixes))  # < max_lag_s = 0.5
     in_order, late = TargetLIEKF(PARAMS), TargetLIEKF(PARAMS)
     arrivals = sorted(((stamp + delay, stamp, y) for (stamp, y), delay in zip(fixes, delays, strict=True)),
@@ -474,6 +489,8 @@ def test_delayed_measurements_give_the_in_order_result() -> None:
             upcoming = next(pending, None)
     assert held_in_order > 10  # the sequence exercises ZUPT entries and exits
     assert late.counters.counts.get("too_old", 0) == 0
+    if hostile:
+        assert in_order.counters["gated"] > 20 and in_order.counters["reinitialized"] >= 1
     assert in_order.time == late.time == t
     assert_same_estimate(late.estimate(), in_order.estimate(), tol=1e-9)
 
@@ -557,6 +574,170 @@ def test_outlier_during_a_stop_is_gated_and_rarely_ends_the_hold() -> None:
             assert np.linalg.norm(liekf.estimate().position - target) < 0.05
             assert liekf.counters["reinitialized"] == 0
     assert trials >= 30 and exits[True] <= exits[False] + 4
+
+
+def line_fixes(rng: np.random.Generator, n: int, speed: float) -> list[tuple[float, float, float, float]]:
+    """n fixes (t, x, y, σ²) at 10 Hz, ~20 % of the slots dropped, of a point moving at ``speed`` m/s in a
+    random direction, with σ = 2 cm noise."""
+    heading = rng.uniform(-math.pi, math.pi)
+    stamps = np.sort(rng.choice(np.arange(round(1.25 * n)), n, replace=False)) * 0.1 + 10.0
+    start = rng.uniform(-2.0, 2.0, 2)
+    return [(float(t), float(start[0] + speed * math.cos(heading) * (t - 10.0) + rng.normal(0.0, SIGMA)),
+             float(start[1] + speed * math.sin(heading) * (t - 10.0) + rng.normal(0.0, SIGMA)), SIGMA**2)
+            for t in stamps]
+
+
+@pytest.mark.parametrize("ghosts", [0, 1, 2, 3, 4, 5])
+def test_line_fit_rests_on_exactly_the_true_fixes(ghosts: int) -> None:
+    """Up to 5 of 9 fixes (more than half) teleported 1–2 m, at random places in the window (the newest
+    too): the fit uses exactly the true fixes, and equals their least-squares line (numpy reference)."""
+    rng = np.random.default_rng(700 + ghosts)
+    for _ in range(25):
+        true = line_fixes(rng, 9, rng.uniform(0.0, 0.36))
+        fixes = list(true)
+        for k in rng.choice(9, ghosts, replace=False):
+            t, x, y, var = fixes[k]
+            gx, gy = ghost(rng, np.array([x, y]))
+            fixes[k] = (t, float(gx), float(gy), var)
+        fit = liekf_module._line_fit(tuple(fixes), fixes[0][0], PARAMS.max_speed)
+        assert fit is not None
+        ux, uy, var_u, px, py, _, used = fit
+        kept = [f for f in fixes if f in true]
+        assert used == kept
+        t = np.array([f[0] for f in kept])
+        (vx, x0), (vy, y0) = np.polyfit(t, [f[1] for f in kept], 1), np.polyfit(t, [f[2] for f in kept], 1)
+        t_end = fixes[-1][0]
+        assert (ux, uy) == (pytest.approx(vx, abs=1e-9), pytest.approx(vy, abs=1e-9))
+        assert (px, py) == (pytest.approx(x0 + vx * t_end, abs=1e-9), pytest.approx(y0 + vy * t_end, abs=1e-9))
+        assert var_u == pytest.approx(SIGMA**2 / float(((t - t.mean()) ** 2).sum()), rel=1e-9)
+
+
+def test_line_fit_needs_four_consistent_fixes_and_a_plausible_speed() -> None:
+    rng = np.random.default_rng(710)
+    for _ in range(20):
+        fixes = line_fixes(rng, 9, 0.2)
+        for k in range(6):  # 3 true fixes left: too few to tell the line from the ghosts
+            t, x, y, var = fixes[k]
+            gx, gy = ghost(rng, np.array([x, y]))
+            fixes[k] = (t, float(gx), float(gy), var)
+        assert liekf_module._line_fit(tuple(fixes), fixes[0][0], PARAMS.max_speed) is None
+        fast = line_fixes(rng, 6, 1.3)  # consistent, but faster than any Target 1
+        assert liekf_module._line_fit(tuple(fast), fast[0][0], PARAMS.max_speed) is None
+        fit = liekf_module._line_fit(tuple(fast), fast[0][0], 2.0)
+        assert fit is not None and math.hypot(fit[0], fit[1]) == pytest.approx(1.3, abs=0.15)
+
+
+def test_a_hold_left_among_outliers_restarts_at_the_true_speed() -> None:
+    """A 4 s stop, then 0.25 m/s straight on; two of the first eight fixes after the start are 1–2 m
+    outliers (before, two bad fixes in the exit window restarted the track at 1.5–17 m/s): the track
+    leaves the hold within 1.2 s with a speed near the truth, stays on the target, never re-initializes."""
+    truth = scripted_truth([(4.0, 0.25, 0.3), (4.0, 0.0, 0.0), (4.0, 0.25, 0.0)])
+    go = 800
+    for seed in range(12):
+        rng = np.random.default_rng(720 + seed)
+        bad = {go + 10 * int(k) for k in rng.choice(8, 2, replace=False)}
+        liekf = TargetLIEKF(PARAMS)
+        exit_tick = None
+        for k, row in enumerate(truth):
+            liekf.predict(row[0])
+            if k % 10:
+                continue
+            y = row[[1, 2, 6]] + rng.normal(0.0, SIGMA, 3)
+            liekf.update(row[0], ghost(rng, row[[1, 2, 6]]) if k in bad else y, N_ISO)
+            e = liekf.estimate()
+            if k > go and exit_tick is None and not e.stopped:
+                exit_tick = k
+                assert e.speed == pytest.approx(truth[k, 5], abs=0.2)
+            if k > go + 150:
+                assert not e.stopped and np.linalg.norm(e.position - row[[1, 2, 6]]) < 0.06
+        assert exit_tick is not None and exit_tick - go <= 120
+        assert liekf.counters["reinitialized"] == 0 and liekf.counters["gated"] >= 2
+
+
+def test_a_teleporting_ghost_stream_never_restarts_the_track() -> None:
+    """Every report replaced for 2 s by a ghost 1–2 m from the target at a fresh place each time: all
+    gated, no restart (the track coasts on its prediction); once true fixes return the track is on
+    the target, at worst after a restart on three of them (when it coasted beyond their gate)."""
+    truth = scripted_truth([(9.0, 0.25, 0.4)])
+    restarts = 0
+    for seed in range(6):
+        rng = np.random.default_rng(730 + seed)
+        liekf = TargetLIEKF(PARAMS)
+        for k, row in enumerate(truth):
+            liekf.predict(row[0])
+            if k % 10:
+                continue
+            point = row[[1, 2, 6]]
+            spoofed = 400 <= k < 600
+            result = liekf.update(row[0], ghost(rng, point) if spoofed else point + rng.normal(0.0, SIGMA, 3), N_ISO)
+            if spoofed:
+                assert result.reason == "gated"
+            if result.reinitialized and k > 0:
+                assert 600 <= k <= 600 + 10 * PARAMS.lost_after_rejections
+                restarts += 1
+        assert liekf.counters["gated"] >= 20
+        assert np.linalg.norm(liekf.estimate().position - truth[-1, [1, 2, 6]]) < 0.05
+    assert restarts <= 3
+
+
+def test_a_lost_track_restarts_on_the_targets_own_fixes_among_ghosts() -> None:
+    """The target's reports jump 1 m (the track is truly lost) while every other report is a ghost: the
+    track restarts once, on the target's own fixes (three that agree, ghosts skipped), within 1 s."""
+    truth = scripted_truth([(8.0, 0.2, 0.3)])
+    jump = np.array([0.0, 1.0, 0.0])
+    for seed in range(8):
+        rng = np.random.default_rng(740 + seed)
+        liekf = TargetLIEKF(PARAMS)
+        restarted = None
+        for k, row in enumerate(truth):
+            liekf.predict(row[0])
+            if k % 10:
+                continue
+            point = row[[1, 2, 6]] + (jump if k >= 400 else 0.0)
+            spoofed = k >= 400 and (k // 10) % 2 == 0
+            result = liekf.update(row[0], ghost(rng, point) if spoofed else point + rng.normal(0.0, SIGMA, 3), N_ISO)
+            if result.reinitialized and k > 0:
+                assert restarted is None and not spoofed
+                restarted = k
+        assert restarted is not None and restarted - 400 <= 100
+        assert liekf.counters["reinitialized"] == 1
+        assert np.linalg.norm(liekf.estimate().position - (truth[-1, [1, 2, 6]] + jump)) < 0.05
+
+
+def test_consistent_chain_agrees_pairwise_and_skips_ghosts() -> None:
+    """The chain holds the newest fix and agreeing earlier ones only (checked against the distance rule
+    written out here); with the newest a ghost there is none; a target at the speed bound agrees."""
+    gate = chi2.ppf(liekf_module.REINIT_CONSISTENCY_PROBABILITY, 3)
+    var = SIGMA**2
+
+    def agree(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+        gap = float(np.linalg.norm(np.subtract(a[1:4], b[1:4]))) - PARAMS.max_speed * abs(a[0] - b[0])
+        return gap <= 0.0 or gap * gap <= gate * (a[4] + b[4])
+
+    rng = np.random.default_rng(750)
+    for _ in range(200):
+        velocity = rng.normal(0.0, 0.2, 3)
+        fixes = []
+        for k in range(8):
+            t = 0.1 * k
+            point = velocity * t + rng.normal(0.0, SIGMA, 3)
+            if rng.random() < 0.5 and k < 7:
+                point = ghost(rng, point)
+            fixes.append((t, *point.tolist(), var))
+        chain = liekf_module._consistent_chain(tuple(fixes), 3, PARAMS.max_speed, gate)
+        if chain is not None:
+            assert chain[-1] == fixes[-1] and len(chain) == 3
+            assert all(agree(a, b) for a, b in itertools.combinations(chain, 2))
+            assert [f[0] for f in chain] == sorted(f[0] for f in chain)
+        true = [f for f in fixes if np.linalg.norm(np.subtract(f[1:4], velocity * f[0])) < 0.2]
+        if len(true) >= 3:  # the newest is true: three of the target's own fixes always make a chain
+            assert chain is not None and all(f in true for f in chain)
+        newest_ghost = (*ghost(rng, velocity * 0.8)[:3].tolist(),)
+        assert liekf_module._consistent_chain((*fixes, (0.8, *newest_ghost, var)), 3, PARAMS.max_speed, gate) is None
+    at_limit = tuple((0.2 * k, PARAMS.max_speed * 0.2 * k, 0.0, 0.0, var) for k in range(3))
+    assert liekf_module._consistent_chain(at_limit, 3, PARAMS.max_speed, gate) == list(at_limit)
+    too_fast = tuple((0.2 * k, 1.5 * PARAMS.max_speed * 0.2 * k, 0.0, 0.0, var) for k in range(3))
+    assert liekf_module._consistent_chain(too_fast, 3, PARAMS.max_speed, gate) is None
 
 
 def test_frame_invariance() -> None:

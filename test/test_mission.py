@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from target_protection.core import mission as m
+from target_protection.core.brain import DefenderBrain
 from target_protection.core.mission import MissionInputs, PhaseManager, transition_kind
-from target_protection.core.params import MissionParams
-from target_protection.core.types import Phase
+from target_protection.core.params import DefenderParams, MissionParams
+from target_protection.core.types import Odometry, Phase, SensorScan
 from target_protection.core.validation import ParameterError
 
 R_MIN = 0.5
@@ -383,3 +385,99 @@ def test_invalid_configuration_is_refused() -> None:
         PhaseManager(MissionParams(), R_MIN, -1.0)
     with pytest.raises(ParameterError, match="r_safe"):
         PhaseManager(MissionParams(r_safe=4.0), R_MIN, ARRIVAL)
+
+
+# ------------------------------------------------------- the brain counts only the reports the Target 2 track accepts
+
+SIGMA = 0.02  # m per axis, SPEC §7
+OWN = np.array([0.0, 0.0, 0.7])  # a hovering Defender (odom = body orientation)
+GROUND = np.array([0.5, 0.0, 0.2])  # static Target 1 (odom), m: the hover height is reached at once
+
+
+def hover_run(intruder_at: Callable[[float, np.random.Generator], np.ndarray | None], duration: float,
+              seed: int) -> DefenderBrain:
+    """Feed a brain 100 Hz odometry of the hover and 10 Hz scans (σ = 2 cm) of Target 1 and of the
+    intruder point ``intruder_at(t, rng)`` (odom, m; None: not in the scan)."""
+    brain = DefenderBrain(DefenderParams())
+    rng = np.random.default_rng(seed)
+    for k in range(round(duration / 0.01) + 1):
+        t = k * 0.01
+        brain.on_odometry(Odometry(t, OWN, np.eye(3), np.zeros(3)))
+        if k % 10 == 0:
+            point = intruder_at(t, rng)
+            intruder = None if point is None else point - OWN + rng.normal(0.0, SIGMA, 3)
+            brain.on_scan(SensorScan(t, GROUND - OWN + rng.normal(0.0, SIGMA, 3), intruder, np.zeros((0, 3))))
+        brain.step(t)
+    return brain
+
+
+def detections(brain: DefenderBrain) -> list[float]:
+    return [tr.t for tr in brain.mission.transitions if tr.cause == m.ATTACK]
+
+
+FAKE = GROUND + np.array([1.5, 0.0, 0.6])  # spoofed reports inside the yellow zone (as scenario "spoof"), m
+
+
+def hovering(t: float) -> np.ndarray:
+    """A real attacker holding 5 m out (outside the yellow zone), tracked from t = 0 (a held track)."""
+    return GROUND + np.array([5.0, 0.0, 0.6])
+
+
+def circling(t: float) -> np.ndarray:
+    """A real attacker circling Target 1 5 m out at 0.25 m/s (a moving track)."""
+    angle = 0.05 * t
+    return GROUND + np.array([5.0 * math.cos(angle), 5.0 * math.sin(angle), 0.6])
+
+
+@pytest.mark.parametrize(("attacker", "burst", "pulled_at"), [(hovering, 6, None), (hovering, 7, 7),
+                                                              (circling, 6, None), (circling, 7, 7)])
+def test_a_steady_fake_counts_only_once_the_track_took_it(attacker: Callable[[float], np.ndarray], burst: int,
+                                                           pulled_at: int | None) -> None:
+    """A steady fake replacing the real reports for ``burst`` scans is gated by the track following the real
+    attacker, so it does not pull the Defender away at its 3rd scan (by raw points it did). It counts once
+    the track took it: the track restarts on it at the 5th gated fake (4 agreeing), which counts, so 7 pull,
+    at the 7th. A held track (hovering attacker) does not leave its hold for the fakes either: they are
+    farther than the attacker could have flown."""
+    start = 3.0
+
+    def report(t: float, rng: np.random.Generator) -> np.ndarray:
+        return FAKE if start - 1e-9 <= t < start + SCAN * burst - 1e-9 else attacker(t)
+
+    brain = hover_run(report, 6.0, 1)
+    if pulled_at is None:
+        assert detections(brain) == [] and brain.phase is Phase.PHASE1
+        assert brain.intruder.counters["gated"] >= burst
+    else:
+        assert detections(brain) == [pytest.approx(start + SCAN * (pulled_at - 1))]
+
+
+def test_a_teleporting_intruder_ghost_never_counts_three_times() -> None:
+    """No real attacker; for 10 s every scan reports one at a fresh random place inside the yellow zone: the
+    first starts a track, which gates the ones after it (they never agree with it, nor with each other, so it
+    never restarts either), and the Defender stays in Phase 1."""
+    def ghost(t: float, rng: np.random.Generator) -> np.ndarray:
+        radius, bearing = 3.2 * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
+        return GROUND + np.array([radius * math.cos(bearing), radius * math.sin(bearing), 0.6])
+
+    brain = hover_run(lambda t, rng: ghost(t, rng) if t >= 2.0 - 1e-9 else None, 12.0, 2)
+    assert detections(brain) == [] and brain.phase is Phase.PHASE1
+    counts = brain.intruder.counters
+    assert counts["initialized"] == 1 and counts["reinitialized"] == 0 and counts["gated"] >= 95
+
+
+def test_a_real_attackers_reports_are_accepted_and_detected_three_scans_in() -> None:
+    """An attacker flying in at 0.3 m/s from 5.6 m: its reports are accepted (up to the gate's 0.1 %
+    false alarms) and TRANSITION comes at the third scan inside the yellow zone (a reading of the rule on
+    the noise-free entry time, ± one scan for noise), as it did when raw points counted."""
+    bearing, speed, r0 = 0.7, 0.3, 5.6
+
+    def attacker(t: float, rng: np.random.Generator) -> np.ndarray:
+        r = r0 - speed * t
+        return GROUND + np.array([r * math.cos(bearing), r * math.sin(bearing), 0.6])
+
+    for seed in range(4):
+        brain = hover_run(attacker, 8.0, 10 + seed)
+        assert brain.intruder.counters["gated"] <= 1
+        entry = (r0 - MissionParams().r_detec) / speed  # s
+        third = (math.ceil(entry / SCAN - 1e-9) + 2) * SCAN
+        assert detections(brain) == [pytest.approx(third, abs=SCAN + 1e-6)]

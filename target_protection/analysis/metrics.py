@@ -177,6 +177,20 @@ def respacing_time(log: RunLog) -> float | None:
                          RESPACING_HOLD_S)
 
 
+def phase1_spacing_time(log: RunLog, tolerance_deg: float = RESPACING_TOLERANCE_DEG,
+                        window_s: float = 1.0) -> float | None:
+    """Seconds from the start of the run until the Phase-1 formation error, as an RMS over trailing
+    ``window_s`` windows (the mean error, not one sample's), is within ``tolerance_deg`` and stays there
+    until the swarm leaves Phase 1 (see :func:`settling_time`); None if it never does. The scale target
+    (issue "Scale"): within 30 s for every swarm size."""
+    squared = formation_error_series(log, Phase.PHASE1) ** 2
+    width = max(1, round(window_s / log.dt))
+    rolling = np.full(len(squared), np.nan)
+    if len(squared) >= width:
+        rolling[width - 1:] = np.sqrt(np.convolve(squared, np.ones(width), "valid") / width)
+    return settling_time(log.t, rolling, tolerance_deg, 0.0)
+
+
 def _first_transition(log: RunLog, to: Phase, from_: Phase | None = None) -> float | None:
     times = [tr["t"] for tr in log.transitions if tr["to"] == to.value and (from_ is None or tr["from"] == from_.value)]
     return float(min(times)) if times else None
@@ -314,6 +328,7 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
         "rejected_inputs": log.counters,
         "rejected_inputs_total": _totals(log.counters),
         "respacing_time_s": respacing_time(log),
+        "phase1_spacing_time_s": phase1_spacing_time(log),
         "phases": {key: _phase_metrics(log, key, phase, returning) for key, phase in PHASE_KEYS.items()},
     }
 

@@ -12,12 +12,15 @@ odometry frame *as its odometry defines it at sample k*: ``p_odom = Rz(yaw) p_wo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from target_protection.core.types import Phase
+
+if TYPE_CHECKING:
+    from target_protection.core.brain import DefenderBrain
 
 FloatArray = NDArray[np.float64]
 PHASES: tuple[Phase, ...] = tuple(Phase)
@@ -26,6 +29,26 @@ ABSENT = -1  # phase code of a Defender that is not (or no longer) in the run
 
 # Columns of the estimate arrays (``est_ground``/``est_intruder``), odom frame.
 EST_X, EST_Y, EST_Z, EST_HEADING, EST_YAW_RATE, EST_SPEED = range(6)
+
+EstimateRow = tuple[float, float, float, float, float, float]  # the columns above
+DefenderSample = tuple[int, EstimateRow | None, EstimateRow | None, tuple[float, float] | None, float]
+"""(phase code, Target 1 row, Target 2 row, (d_ahead, d_behind) rad, commanded radius m)."""
+
+
+def sample_defender(brain: DefenderBrain) -> DefenderSample:
+    """What the log keeps of one Defender at one tick (its own ``odom`` frame; None = not initialized):
+    the filters' means only — no covariance is materialized — so recording stays cheap. The headless
+    runner and the offline bag replay both log through this."""
+    rows: list[EstimateRow | None] = []
+    for target_filter in (brain.ground, brain.intruder):
+        if target_filter.initialized:
+            mean = target_filter.mean()
+            x, y, z = mean.position.tolist()
+            rows.append((x, y, z, mean.heading, mean.yaw_rate, mean.speed))
+        else:
+            rows.append(None)
+    gaps = brain.gap_filter.gaps if brain.gap_filter.initialized else None
+    return PHASE_CODE[brain.phase], rows[0], rows[1], gaps, brain.radius
 
 
 @dataclass

@@ -19,6 +19,10 @@ NEUTRALIZATION          encirclement of Target 2 with a radius shrinking to r_st
 DONE                    hold the collapse: stay at r_stop around Target 2 (a Defender that merely
                         stopped would let a not-yet-intercepted attacker through)
 ======================  ==================================================================
+
+Every command also carries a heading set-point (``yaw`` parameters): the body x axis, and with it a
+limited field of view, kept on what the phase needs to see (:meth:`DefenderBrain._yaw_setpoint`).
+Measurements need no change for it: each is rotated with the odometry attitude at its own stamp.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ _SPREAD_ABOVE_M = 0.15  # m above the start: from here TAKEOFF already spreads o
 _ENCIRCLED = {Phase.TAKEOFF: "ground", Phase.PHASE1: "ground", Phase.PHASE2: "intruder",
               Phase.NEUTRALIZATION: "intruder", Phase.DONE: "intruder"}
 _COLLAPSING = frozenset((Phase.NEUTRALIZATION, Phase.DONE))
+_SPACED = frozenset((Phase.TAKEOFF, Phase.PHASE1, Phase.PHASE2))  # the yaw keeps the neighbours in view
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,7 +176,8 @@ class DefenderBrain:
             self.gap_filter.reset()  # alone on the circle: no gaps to hold on to
         elif centre_rel is not None:
             gap_params = self.params.phase_filter
-            gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius)
+            gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
+                                gap_params.radial_band)
             if gaps is not None:
                 self.gap_filter.update(gaps)
         self.flocking.observe(scan.stamp, friendlies_rel)
@@ -180,10 +186,18 @@ class DefenderBrain:
     # ------------------------------------------------------------------ tick
     def step(self, t: float) -> Command | None:
         """Control tick at time ``t`` (s): predict, decide, command (every tick once odometry has
-        arrived, so that a node publishes one set-point per odometry sample; None before)."""
+        arrived, so that a node publishes one set-point per odometry sample; None before).
+
+        A ``t`` that is not finite (``step_non_finite_time``) or more than :data:`MAX_ODOMETRY_GAP_S`
+        from the last accepted odometry stamp (``step_time_jump``) is counted and changes nothing:
+        the last command is returned (None if there is none yet).
+        """
         if not self._odometry:
             return None
         own = self._odometry[-1]
+        if not abs(t - own.stamp) <= MAX_ODOMETRY_GAP_S:  # also False for NaN
+            self.counters.add("step_time_jump" if math.isfinite(t) else "step_non_finite_time")
+            return self._last_command
         dt = self.params.dt
         self.ground.predict(t)
         self.intruder.predict(t)
@@ -222,6 +236,16 @@ class DefenderBrain:
     def radius(self) -> float:
         """The last commanded encirclement radius, m (NaN outside encirclement)."""
         return self._radius
+
+    def rejections(self) -> dict[str, int]:
+        """Every counted input and event of this Defender, by reason: the brain's own input checks, then
+        those of its Target 1 and Target 2 filters, phase-gap filter and flocking, prefixed
+        ``target_ground.``, ``intruder.``, ``phase_gaps.`` and ``flocking.`` (what a run records)."""
+        counts = dict(self.counters.counts)
+        for prefix, counters in (("target_ground", self.ground.counters), ("intruder", self.intruder.counters),
+                                 ("phase_gaps", self.gap_filter.counters), ("flocking", self.flocking.counters)):
+            counts.update((f"{prefix}.{reason}", count) for reason, count in counters.counts.items())
+        return counts
 
     def reconfigure(self, params: DefenderParams) -> None:
         """Apply new parameters at runtime. Only the controller's sections (``RUNTIME_SECTIONS``) may
@@ -300,6 +324,10 @@ class DefenderBrain:
     def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector,
                          ground: TargetMean | None, intruder: TargetMean | None) -> None:
         before = self.mission.phase
+        if scan and intruder_measured is not None and self._last_intruder_seen != t:
+            # Only a report the Target 2 track accepted at this scan (its first fix, or one inside its χ²
+            # gate) is evidence: a fake that disagrees with the track never counts toward detection.
+            intruder_measured = None
         if intruder is not None and (
             self._last_intruder_seen is None
             or t - self._last_intruder_seen > self.params.mission.intruder_lost_timeout_s
@@ -342,6 +370,97 @@ class DefenderBrain:
 
     def _command(self, t: float, own: Odometry, ground: TargetMean | None,
                  intruder: TargetMean | None) -> Command | None:
+        """The phase's set-point (:meth:`_position_command`) with the yaw set-point of :meth:`_yaw_setpoint`;
+        with a yaw but no position set-point (turning to find Target 1), the position is held as
+        :meth:`step` holds it."""
+        yaw = self._yaw_setpoint(t, own, ground, intruder) if self.params.yaw.enabled else None
+        command = self._position_command(t, own, ground, intruder, yaw)
+        if command is None and yaw is not None:
+            last = self._last_command
+            return Command(t, last.position if last is not None else own.position.copy(), np.zeros(3), yaw)
+        return command
+
+    def _yaw_setpoint(self, t: float, own: Odometry, ground: TargetMean | None,
+                      intruder: TargetMean | None) -> float | None:
+        """Heading set-point (rad, ``odom``) for a sensor that sees ``field_of_view`` about body x.
+
+        The body x axis points at the target the phase needs — Target 1 in TAKEOFF and PHASE1 and on
+        the flight back, Target 2 otherwise — turned by at most ``usable`` = ``field_of_view``/2 −
+        ``fov_margin``, so that the target stays in view, toward what else should be seen: while
+        encircling, the neighbours (:meth:`_neighbour_offset`); then, overriding them if it fits, Target 2
+        in PHASE1 while it is being seen (the detection persistence counts consecutive scans) and Target 1
+        on the way to and around Target 2 (the zones are measured from its estimate). All round vision
+        looks straight at the target. With nothing to look at yet the set-point leads the heading by
+        ``search_lead``: the Defender turns in place until its sensor finds Target 1. None (hold) within
+        ``min_distance`` of the target, where its bearing is noise (the collapse onto Target 2).
+        """
+        params = self.params.yaw
+        phase = self.mission.phase
+        look: TargetMean | None
+        also: TargetMean | None
+        if phase in (Phase.TAKEOFF, Phase.PHASE1):
+            seen = self._last_intruder_seen
+            recent = seen is not None and t - seen <= self.params.mission.intruder_lost_timeout_s
+            look, also = ground, intruder if recent else None
+        elif phase is Phase.TRANSITION and self.mission.returning:
+            look, also = ground, None
+        else:
+            look, also = intruder, ground
+        if look is None:
+            R = own.rotation
+            return math.remainder(math.atan2(float(R[1, 0]), float(R[0, 0])) + params.search_lead, math.tau)
+        x, y, _ = own.position.tolist()
+        lx, ly, _ = look.position.tolist()
+        lx, ly = lx - x, ly - y
+        near = params.min_distance * params.min_distance
+        if lx * lx + ly * ly < near:
+            return None
+        yaw = math.atan2(ly, lx)
+        half = 0.5 * params.field_of_view
+        if half >= math.pi:
+            return yaw
+        reach = half - params.fov_margin
+        usable = max(0.0, reach)
+        offset = self._neighbour_offset(t, reach, usable) if phase in _SPACED else 0.0
+        if also is not None:
+            ax, ay, _ = also.position.tolist()
+            ax, ay = ax - x, ay - y
+            if ax * ax + ay * ay >= near:
+                bearing = math.remainder(math.atan2(ay, ax) - yaw, math.tau)
+                low, high = max(-usable, bearing - usable), min(usable, bearing + usable)
+                if low <= high:
+                    offset = min(max(offset, low), high)
+        return math.remainder(yaw + offset, math.tau)
+
+    def _neighbour_offset(self, t: float, reach: float, usable: float) -> float:
+        """View offset (rad, CCW from the bearing of the encircled target, within ±``usable``) that keeps
+        the neighbours in view, the view reaching ``reach`` either side of its axis.
+
+        On a circle, a neighbour a gap d away is seen (π − d)/2 off the direction of the centre (the
+        inscribed angle): the leader to the right, the follower to the left, so at n = 3 and equal gaps both
+        ±30° off, and a close one near ±90°, beyond a centred 120° view. With both gaps estimated the view
+        is centred on the span of {target, leader, follower} (predicted between scans by the gap filter),
+        or, if that is wider than the view, keeps the nearer neighbour (the smaller gap) in it. With fewer
+        than two neighbours estimated, another may be hidden beside this Defender: the view sweeps
+        sinusoidally over ±``usable`` with period ``sweep_period_s``.
+        """
+        gap_filter = self.gap_filter
+        if not gap_filter.initialized or gap_filter.n_neighbours < 2:
+            return usable * math.sin(math.tau * t / self.params.yaw.sweep_period_s)
+        d_ahead, d_behind = gap_filter.gaps
+        leader = -0.5 * (math.pi - d_ahead)
+        follower = 0.5 * (math.pi - d_behind)
+        low, high = min(leader, follower, 0.0), max(leader, follower, 0.0)
+        if high - low <= 2.0 * reach:
+            offset = 0.5 * (low + high)
+        else:
+            offset = leader + reach if d_ahead <= d_behind else follower - reach
+        return min(max(offset, -usable), usable)
+
+    def _position_command(self, t: float, own: Odometry, ground: TargetMean | None, intruder: TargetMean | None,
+                          yaw: float | None) -> Command | None:
+        """The current phase's waypoint and feed-forward (module doc), carrying ``yaw``; None without a
+        target to steer by."""
         phase = self.mission.phase
         self._radius = math.nan
         if phase is Phase.TAKEOFF:
@@ -350,7 +469,7 @@ class DefenderBrain:
                 return None
             if self._start_height is not None and own.position[2] - self._start_height < _SPREAD_ABOVE_M:
                 # Clear the ground vertically first; above it, spread on the circle while climbing.
-                return Command(t, np.array([own.position[0], own.position[1], hover]), np.zeros(3))
+                return Command(t, np.array([own.position[0], own.position[1], hover]), np.zeros(3), yaw)
         if phase is Phase.TRANSITION:
             returning = self.mission.returning
             goal = ground if returning else intruder
@@ -366,7 +485,7 @@ class DefenderBrain:
             goal_point = np.array([rim_x, rim_y, goal.position[2] + height])
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
             flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)
-            return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity)
+            return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity, yaw)
         around_ground = _ENCIRCLED.get(phase) == "ground"
         centre = ground if around_ground else intruder
         if centre is None:
@@ -406,4 +525,4 @@ class DefenderBrain:
             if distance > 1e-6:
                 inward = self.params.neutralization.shrink_rate / distance
                 velocity = velocity - np.array([inward * dx, inward * dy, 0.0])
-        return Command(t, result.position, velocity)
+        return Command(t, result.position, velocity, yaw)

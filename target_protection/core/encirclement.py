@@ -34,7 +34,16 @@ neighbour seen, at start-up and after a loss; the unwrapped law stays smooth the
 
 Stability (linearized about equal gaps D = 2π/n, gaps held for T_u): the gap dynamics are
 k_φ/D² times the ring Laplacian, whose eigenvalues reach −4, so forward stepping is stable only for
-k_φ < D²/(2 T_u) (:func:`stable_k_phi_bound`).
+k_φ < D²/(2 T_u) (:func:`stable_k_phi_bound`); acting L updates late, only for
+k_φ/D² < sin(π/(4L + 2))/(2 T_u) (:func:`stable_kappa`).
+
+Scale (decision, SPEC §5.1). With k_φ = κ (2π/n)² (the ``swarm-N`` scenarios derive k_φ so from
+``scaling.kappa``, :func:`~target_protection.sim.scenario.apply_scaling`) the bound on κ is the same for
+every n. In closed loop (100 Hz gap prediction, the vehicle's lag, 10 Hz measurements through the gap
+filter) the formation of 10 and of 30 Defenders breaks up between κ = 4 and 5 (seed 1000, Phase 1 only:
+formation error 3.5° → 14° at n = 10, 1.1° → 2.6° at n = 30): :func:`stable_kappa` with an effective
+lag of 0.08 s. κ = 1 s⁻¹ keeps a factor 4.5 below it, which the 1/d law needs: a gap at half its
+nominal size has four times the local gain (start-up). The paper's k_φ = 2.1 at n = 3 is κ = 0.48.
 """
 
 from __future__ import annotations
@@ -79,6 +88,24 @@ def stable_k_phi_bound(n: int, update_period: float) -> float:
     return spacing * spacing / (2.0 * update_period)
 
 
+def stable_kappa(update_period: float, lag: float = 0.0) -> float:
+    """Largest stable normalized gain κ = k_φ / (2π/n)² (1/s), for any n, when the gap estimates change
+    every ``update_period`` s and act ``lag`` s late (vehicle response, estimation): sin(π/(4L + 2))/(2 T_u)
+    with L = lag/T_u.
+
+    Linearized about equal gaps D = 2π/n, each ring mode of the gaps obeys x_{k+1} = x_k − λ κ T_u x_{k−L}
+    with λ ∈ (0, 4] the ring Laplacian's eigenvalue (k_φ/D² = κ). That delay recursion is stable exactly for
+    λ κ T_u < 2 sin(π/(2(2L + 1))); the fastest mode (λ = 4) sets the bound. Without lag it is 1/(2 T_u),
+    :func:`stable_k_phi_bound` normalized; for L ≫ 1 it tends to π/(8 τ), the continuous-time bound of
+    ẋ = −4κ x(t − τ) with τ = lag + T_u/2 (the hold adds half a period). L need not be whole.
+    """
+    if not update_period > 0.0:
+        raise ValueError(f"update_period must be > 0, got {update_period!r}")
+    if not lag >= 0.0:
+        raise ValueError(f"lag must be >= 0, got {lag!r}")
+    return math.sin(math.pi / (4.0 * lag / update_period + 2.0)) / (2.0 * update_period)
+
+
 def phase_law(omega_d: float, gaps: tuple[float, float] | None, k_phi: float, omega_max: float,
               gap_guard: float) -> float:
     """ω_i = ω_d + k_φ (1/d_behind − 1/d_ahead), saturated at ±omega_max (rad/s).
@@ -102,7 +129,8 @@ def phase_law(omega_d: float, gaps: tuple[float, float] | None, k_phi: float, om
 def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: Vector,
              gaps: tuple[float, float] | None, params: EncirclementParams, dt: float, height: float,
              radius: float | None = None, n_defenders: int | None = None,
-             gap_guard: float = 0.05, reference_phase: float | None = None) -> EncircleCommand:
+             gap_guard: float = 0.05, reference_phase: float | None = None,
+             push: tuple[float, float] = (0.0, 0.0)) -> EncircleCommand:
     """Next encirclement waypoint and feed-forward velocity (SPEC §5.1).
 
     own_position: (3,) m, own position in ``odom``. target_position: (3,) m, filtered target
@@ -111,7 +139,9 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
     radius: overrides r_i, m (neutralization collapse). n_defenders: swarm size n for
     k_φ = κ (2π/n)² when ``params.kappa`` > 0. gap_guard: rad, see :func:`phase_law`.
     reference_phase: rad, the previous command's ``reference_phase`` (None: none yet, e.g. at phase
-    entry).
+    entry). push: (2,) m, horizontal offset added to the waypoint (the separation from too close
+    neighbours, :meth:`~target_protection.core.flocking.Flocking.separation`); ignored with a ``radius``
+    override (the collapse brings the Defenders together on purpose).
 
     * φ_i = atan2 of own minus target (horizontal).
     * Base phase φ_b = φ_i + clip(wrap(reference_phase − φ_i), ±phase_servo_limit), or φ_i without
@@ -124,8 +154,15 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
     * ω_i from :func:`phase_law`.
     * r_i = r_min + max(0, k_r d_r cos α), d_r = ‖v_t‖ Δt, α between the next radial unit vector
       u = [cos(φ_b + ω_i Δt), sin(φ_b + ω_i Δt)] and v_t, i.e. d_r cos α = Δt (u · v_t).
-    * p_des = p̂ + v_t Δt + r_i u, z_des = target z + h; velocity = v_t + ω_i r_i u⊥, z = 0;
-      reference_phase = φ_b + ω_i Δt, wrapped to [−π, π).
+    * Placement radius ρ = r_i, or, with ``approach_limit`` a > 0 (and no ``radius`` override),
+      clip(r_i, ρ_i − a, ρ_i + a) with ρ_i the measured distance from the target: far off the circle
+      (start-up, arrival from a transition) the Defender closes in at a bounded radial speed
+      (≈ ω_n a/(2ζ) through its position loop) instead of at full speed, so that the speed limit leaves
+      room for the phase law's tangential spreading; two Defenders on one ray, arriving at full speed,
+      would otherwise meet on the circle before the phase law has separated them.
+    * p_des = p̂ + v_t Δt + ρ u + push, z_des = target z + h; velocity = v_t + ω_i ρ u⊥, z = 0 (the
+      same angular rate at the placement radius); reference_phase = φ_b + ω_i Δt, wrapped to [−π, π).
+      ``radius`` in the result is r_i.
     """
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -152,11 +189,18 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         base += max(-limit, min(limit, (reference_phase - phase + math.pi) % TWO_PI - math.pi))
     next_phase = base + omega * dt
     ux, uy = math.cos(next_phase), math.sin(next_phase)
-    if radius is None:
-        radius = params.r_min + max(0.0, params.k_r * dt * (ux * vx + uy * vy))
-    tangential = omega * radius
+    px = py = 0.0
+    if radius is not None:
+        placed = radius
+    else:
+        radius = placed = params.r_min + max(0.0, params.k_r * dt * (ux * vx + uy * vy))
+        if params.approach_limit > 0.0:
+            measured = math.hypot(ox - tx, oy - ty)
+            placed = min(max(radius, measured - params.approach_limit), measured + params.approach_limit)
+        px, py = push
+    tangential = omega * placed
     return EncircleCommand(
-        position=np.array((tx + vx * dt + radius * ux, ty + vy * dt + radius * uy, tz + height)),
+        position=np.array((tx + vx * dt + placed * ux + px, ty + vy * dt + placed * uy + py, tz + height)),
         velocity=np.array((vx - tangential * uy, vy + tangential * ux, 0.0)),
         omega=omega,
         nominal_omega=omega_d,

@@ -47,6 +47,19 @@ Decisions (ours, beyond the paper):
   the free arc between its seen neighbours. With the goal on the own bearing, Defenders arriving from one
   side stall: the α-repulsion of the first one on the circle balances the pull of the others toward
   their points just behind it (1.2 m from Target 2 for 5–9 s in the ``paper`` scenario).
+* **Large swarms** (``rim_rank``, the ``swarm-N`` scenarios). A swarm of n arrives from one side: seen from
+  Target 2, a ring of 30 around Target 1 spans ~40°. The free-arc turn moves only its two ends (every inner
+  Defender has close neighbours on both sides), and once Phase 2 begins the phase law's 1/d terms spread a
+  crowd like a diffusion with coefficient k_φ, in a time ∝ n²/κ (minutes at n = 30), so the Defenders
+  entered Phase 2 packed on one side and collided there (measured: 43–134 collision events per run at
+  n = 30). With ``rim_rank`` each Defender takes the slot of its rank among all seen bearings
+  (:meth:`Flocking._rank_turn`, order kept, the whole circle used) and stays on a holding circle outside
+  the arrival radius until it is at its slot: the same runs had 0–2 events and a Phase-2 formation error
+  of ~1° instead of 11–27°. The slots turn with the encirclement's nominal rate so that late arrivals meet
+  the Defenders already there. :meth:`Flocking.separation` gives the encirclement a push away from
+  neighbours closer than a distance (a safety margin under the angle-only phase law).
+* **Association cost.** Beyond a few neighbours the scan-to-scan matching sweeps points sorted by x
+  instead of building the k × k distance matrix (O(k log k): 100 Defenders 51 µs per scan instead of 300).
 
 **Tuning.** At sub-metre spacings the σ-norm is ≈ ‖z‖²/2, so φ works in its linear range and the pair force
 is ≈ c1α (a+b)/2 ρ_h (‖z‖² − d²)/2 ‖z‖: bounded, strongest near d/√3. The pull toward the goal (up to c1γ)
@@ -65,12 +78,14 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from target_protection.core.params import FlockingParams
 from target_protection.core.types import Counters, Vector
 
 MAX_SCAN_GAP_S = 0.5  # s: scans further apart than this are not associated (velocities restart)
 SCALAR_MAX_NEIGHBOURS = 40  # up to this many neighbours the per-tick α-terms run on plain floats (faster)
+_MATRIX_MAX_PAIRS = 400  # association: up to this many (new, old) pairs the full distance matrix is cheaper
 
 
 class FlockingCommand(NamedTuple):
@@ -188,6 +203,7 @@ class Flocking:
         self._velocities = np.zeros((0, 2))
         self._known = np.zeros(0, dtype=bool)
         self._rows: list[tuple[float, float, float, float, bool]] = []
+        self._push: tuple[float, float, float] | None = None  # (distance, push x, push y) of the latest scan
         self.reset()
 
     def reset(self) -> None:
@@ -203,6 +219,8 @@ class Flocking:
         self._shift_y = 0.0
         self._elapsed = 0.0
         self._reference: tuple[float, float, float] | None = None
+        self._rank_bearing: float | None = None  # rad in odom: the swarm's bearing from the goal, latched
+        self._rank_radius = math.nan  # m: the radius of the latest rim_goal
 
     @property
     def neighbour_count(self) -> int:
@@ -240,19 +258,39 @@ class Flocking:
             shift = np.array([self._shift_x, self._shift_y]) * (interval / self._elapsed)
             carried = np.where(self._known[:, None], self._velocities * interval, shift)
             predicted = self._positions + carried - shift
-            for new, old in _greedy_pairs(measured, predicted, self._gate):
-                raw = (measured[new] - self._positions[old] + shift) / interval
-                if self._known[old]:
-                    raw = self._velocities[old] + self._velocity_gain * (raw - self._velocities[old])
-                velocities[new] = raw
-                known[new] = True
+            new, old = _greedy_pairs(measured, predicted, self._gate)
+            raw = (measured[new] - self._positions[old] + shift) / interval
+            previous = self._velocities[old]
+            velocities[new] = np.where(self._known[old, None], previous + self._velocity_gain * (raw - previous), raw)
+            known[new] = True
         self._stamp = stamp
+        self._push = None
         self._positions = measured
         self._velocities = velocities
         self._known = known
         self._rows = self._float_rows()
         self._shift_x = self._shift_y = 0.0
         self._elapsed = 0.0
+
+    def separation(self, distance: float) -> tuple[float, float]:
+        """Push (x, y), m in ``odom``, away from the latest scan's neighbours closer than ``distance`` (m,
+        horizontal): Σ (distance − ρ_j) (−q_j/ρ_j) over those at ρ_j = ‖q_j‖ < distance; (0, 0) for
+        ``distance`` ≤ 0. Computed once per scan: between scans the offsets are the scan's."""
+        if distance <= 0.0 or not self._positions.shape[0]:
+            return 0.0, 0.0
+        cached = self._push
+        if cached is not None and cached[0] == distance:
+            return cached[1], cached[2]
+        q = self._positions
+        rho = np.sqrt(np.einsum("ij,ij->i", q, q))
+        close = (rho < distance) & (rho > 1e-9)
+        if close.any():
+            weight = (distance - rho[close]) / rho[close]
+            x, y = (-(weight @ q[close])).tolist()
+        else:
+            x = y = 0.0
+        self._push = (distance, x, y)
+        return x, y
 
     def rim_goal(self, own_xy: Vector, centre_xy: Vector, radius: float) -> tuple[float, float]:
         """The γ-agent's goal on the circle of ``radius`` (m) around ``centre_xy``, away from seen neighbours.
@@ -274,26 +312,82 @@ class Flocking:
         """
         cx, cy = float(centre_xy[0]), float(centre_xy[1])
         dx, dy = float(own_xy[0]) - cx, float(own_xy[1]) - cy
+        self._rank_radius = radius
         squared = dx * dx + dy * dy
         if squared < 1e-12:
             return cx, cy
         own_bearing = math.atan2(dy, dx)
         bearing = own_bearing
         floor = self.params.rim_max_turn
+        goal_radius = radius
         if floor > 0.0:
-            ahead = behind = math.inf
-            for qx, qy in self._offsets_now():
-                nx, ny = dx + qx, dy + qy
-                if nx * nx + ny * ny < 1e-12:
-                    continue  # a neighbour on the centre has no bearing
-                angle = (math.atan2(ny, nx) - own_bearing) % math.tau
-                ahead = min(ahead, angle)
-                behind = min(behind, math.tau - angle)
-            if ahead < math.inf:
+            turn = None
+            if self.params.rim_rank:
+                slot = self._rank_turn(dx, dy, own_bearing)
+                if slot is not None:
+                    turn, width = slot
+                    # Off its slot, the goal lies on a holding circle whose chords to goals up to rim_max_turn
+                    # ahead stay a lattice spacing outside the arrival radius (Phase 2 would begin wherever the
+                    # Defender first came within it); it closes in as it reaches its slot.
+                    hold = (self.params.arrival_factor * radius + self.params.spacing) / math.cos(0.5 * floor)
+                    goal_radius = radius + (hold - radius) * min(1.0, abs(turn) / width)
+            else:
+                turn = self._arc_turn(dx, dy, own_bearing)
+            if turn is not None:
                 distance = math.sqrt(squared)
-                limit = max(floor, math.acos(radius / distance)) if distance > radius else floor
-                bearing += max(-limit, min(limit, 0.5 * (ahead - behind)))
-        return cx + radius * math.cos(bearing), cy + radius * math.sin(bearing)
+                limit = max(floor, math.acos(goal_radius / distance)) if distance > goal_radius else floor
+                bearing += max(-limit, min(limit, turn))
+        return cx + goal_radius * math.cos(bearing), cy + goal_radius * math.sin(bearing)
+
+    def _arc_turn(self, dx: float, dy: float, own_bearing: float) -> float | None:
+        """(a⁺ − a⁻)/2, rad: the turn to the middle of the free arc (see :meth:`rim_goal`); None alone."""
+        ahead = behind = math.inf
+        for qx, qy in self._offsets_now():
+            nx, ny = dx + qx, dy + qy
+            if nx * nx + ny * ny < 1e-12:
+                continue  # a neighbour on the centre has no bearing
+            angle = (math.atan2(ny, nx) - own_bearing) % math.tau
+            ahead = min(ahead, angle)
+            behind = min(behind, math.tau - angle)
+        return None if ahead == math.inf else 0.5 * (ahead - behind)
+
+    def _rank_turn(self, dx: float, dy: float, own_bearing: float) -> tuple[float, float] | None:
+        """The turn, rad, to this Defender's slot when the m seen Defenders (itself included) are spread
+        evenly around the centre in the order of their bearings (``rim_rank``); None alone.
+
+        Bearings are measured from β, the bearing of the swarm's centroid from the centre, latched at the
+        first call after :meth:`reset` (the start of the flight) and then turned by :meth:`command` at
+        ``rim_rank_turn_gain``·‖goal velocity‖/radius: the rate at which the Defenders that already
+        encircle the goal turn (ω_d), so that the slots stay where they are. Rank k (0 … m − 1, counter-clockwise
+        from β − π) goes to β − π + (k + ½) 2π/m: the middle of the swarm to the side it comes from, its
+        two ends around to the far side, the order (and so every neighbour relation) kept, so the
+        Defenders fan out over the whole circle without crossing paths. The local free-arc rule only
+        moves the ends of a swarm that approaches from one side (each inner Defender sees its neighbours
+        close on both sides), which spreads m Defenders in a time that grows like m²; this spreads all at
+        once. Every Defender sees the same points (within noise), so the ranks agree.
+        """
+        offsets = self._offset_array_now()
+        count = offsets.shape[0]
+        if count == 0:
+            return None
+        x = offsets[:, 0] + dx
+        y = offsets[:, 1] + dy
+        if self._rank_bearing is None:
+            # The centroid of the m Defenders relative to the centre (the own offset from it is (dx, dy)).
+            mx, my = dx + float(offsets[:, 0].sum()) / (count + 1), dy + float(offsets[:, 1].sum()) / (count + 1)
+            self._rank_bearing = math.atan2(my, mx) if mx * mx + my * my > 1e-12 else own_bearing
+        beta = self._rank_bearing
+        own = (own_bearing - beta + math.pi) % math.tau  # in [0, 2π), counted from β − π
+        others = (np.arctan2(y, x) - beta + math.pi) % math.tau
+        rank = int(np.count_nonzero(others < own))
+        width = math.tau / (count + 1)
+        return ((rank + 0.5) * width - own + math.pi) % math.tau - math.pi, width
+
+    def _offset_array_now(self) -> Vector:
+        """(k, 2) horizontal relative positions (m, ``odom``) of the latest scan's neighbours, propagated to now."""
+        shift = np.array([self._shift_x, self._shift_y])
+        moved = self._positions + self._velocities * self._elapsed - shift
+        return np.where(self._known[:, None], moved, self._positions)
 
     def _offsets_now(self) -> list[tuple[float, float]]:
         """Horizontal relative positions (m, ``odom``) of the latest scan's neighbours, propagated to now."""
@@ -332,15 +426,16 @@ class Flocking:
         self._shift_x += vx * dt
         self._shift_y += vy * dt
         self._elapsed += dt
+        if self._rank_bearing is not None:
+            speed = math.hypot(float(goal_velocity[0]), float(goal_velocity[1]))
+            self._rank_bearing += p.rim_rank_turn_gain * speed / self._rank_radius * dt
         return FlockingCommand(np.array([cx, cy, cz]), np.array([ux, uy, uz]))
 
     def _float_rows(self) -> list[tuple[float, float, float, float, bool]]:
         if self._positions.shape[0] > SCALAR_MAX_NEIGHBOURS:
             return []
-        return [
-            (float(q[0]), float(q[1]), float(v[0]), float(v[1]), bool(k))
-            for q, v, k in zip(self._positions, self._velocities, self._known, strict=True)
-        ]
+        return [(px, py, vx, vy, known) for (px, py, vx, vy), known in
+                zip(np.hstack((self._positions, self._velocities)).tolist(), self._known.tolist(), strict=True)]
 
     def _alpha_scalar(self, vx: float, vy: float) -> tuple[float, float]:
         """α-terms on plain floats (few neighbours), positions propagated to now; m/s²."""
@@ -397,19 +492,43 @@ def _saturate(x: float, y: float, z: float, limit: float) -> tuple[float, float,
     return x * shrink, y * shrink, z * shrink
 
 
-def _greedy_pairs(measured: Vector, predicted: Vector, gate: float) -> list[tuple[int, int]]:
-    """Label-free association: (new, old) pairs by increasing distance, each point used once, within gate."""
-    difference = measured[:, None, :] - predicted[None, :, :]
-    distance = np.sqrt(np.sum(difference * difference, axis=2))
-    new_index, old_index = np.nonzero(distance <= gate)
-    order = np.argsort(distance[new_index, old_index], kind="stable")
+def _greedy_pairs(measured: Vector, predicted: Vector, gate: float) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Label-free association: (new, old) index arrays of pairs taken by increasing distance (ties by new,
+    then old index), each point used once, within ``gate`` (m).
+
+    Beyond a few neighbours the candidates come from a sweep over the predicted points sorted by x (only
+    those within ``gate`` in x of a measured point are compared), so a scan costs O(k log k) plus the
+    candidates instead of the k × k distance matrix: with neighbours ≥ 0.5 m apart and a 0.2 m gate a point
+    has a handful of candidates at most. Below that the matrix is cheaper than the sweep's numpy calls.
+    """
+    if measured.shape[0] * predicted.shape[0] <= _MATRIX_MAX_PAIRS:
+        difference = measured[:, None, :] - predicted[None, :, :]
+        matrix = np.sqrt(np.sum(difference * difference, axis=2))
+        new, old = np.nonzero(matrix <= gate)
+        distance = matrix[new, old]
+    else:
+        order = np.argsort(predicted[:, 0], kind="stable")
+        xs = predicted[order, 0]
+        low = np.searchsorted(xs, measured[:, 0] - gate, side="left")
+        counts = np.searchsorted(xs, measured[:, 0] + gate, side="right") - low
+        total = int(counts.sum())
+        starts = np.cumsum(counts) - counts
+        new = np.repeat(np.arange(measured.shape[0]), counts)
+        old = order[np.repeat(low - starts, counts) + np.arange(total)]
+        difference = measured[new] - predicted[old]
+        distance = np.sqrt(np.einsum("ij,ij->i", difference, difference))
+        inside = distance <= gate
+        new, old, distance = new[inside], old[inside], distance[inside]
+    if np.unique(new).size == new.size and np.unique(old).size == old.size:
+        return new, old  # no point has two candidates: nothing to choose
     used_new: set[int] = set()
     used_old: set[int] = set()
-    pairs: list[tuple[int, int]] = []
-    for position in order:
-        new, old = int(new_index[position]), int(old_index[position])
-        if new not in used_new and old not in used_old:
-            used_new.add(new)
-            used_old.add(old)
-            pairs.append((new, old))
-    return pairs
+    keep: list[int] = []
+    for position in np.lexsort((old, new, distance)).tolist():
+        a, b = int(new[position]), int(old[position])
+        if a not in used_new and b not in used_old:
+            used_new.add(a)
+            used_old.add(b)
+            keep.append(position)
+    chosen = np.array(keep, dtype=np.intp)
+    return new[chosen], old[chosen]

@@ -30,12 +30,28 @@ Decisions beyond the paper (evidence: Monte Carlo on tuning seeds >= 1000, SPEC 
   held model is a static point), ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std (the in-place
   rotation rate, then held constant), position process noise scaled by zupt_position_noise_scale,
   heading noise active. Leave when the newest fixes are displaced from the held position, or
-  their fitted velocity is significant (χ²(2) tests robust to a lone outlier; see
+  their fitted velocity is significant (χ²(2) tests; see
   :meth:`TargetLIEKF._leave_hold_if_moving`), restarting position, speed, yaw rate and, when
   needed, heading from a line fitted to the recent fixes. A test on v̂ cannot see a restart (v̂
   is clamped at every held update, and a target that turned in place drives off sideways or
   backwards relative to θ̂). A tight pin (the SPEC's 0.01 rad/s)
   is overconfident whenever the target turns in place or still turns while it stops.
+* Robust restart. The hold's fixes include gated ones (a target that drives off is what the held
+  model rejects), so outliers and spoofed reports are among them: the line is fitted robustly
+  (consensus over pairs of fixes, then least squares on the consistent ones, :func:`_line_fit`),
+  needs ZUPT_FIT_MIN_FIXES consistent fixes within ZUPT_FIT_WINDOW_S — or, failing that (dropout,
+  ghosts), within ZUPT_FIT_LONG_WINDOW_S — and a line faster than max_speed, or farther from the
+  held position than max_speed allows, is refused (the track stays held). Before (one outlier
+  dropped from a 0.5 s window), two bad fixes restarted the track at 1.5–17 m/s; the true fixes
+  were then gated and the track re-initialized, often onto a fake (``outliers``/``spoof`` Phase 1
+  RMSE 3.9×/12× the clean one; 1.03×/1.08× now, seeds 1000–1015).
+* Lost track. After lost_after_rejections gated updates in a row the track restarts at the newest
+  fix only if reinit_consistent_fixes of the newest gated fixes (itself included) describe one
+  plausible motion: pairwise no faster than max_speed, and on a constant-velocity line up to
+  REINIT_MAX_ACCELERATION, within the χ²(3) REINIT_CONSISTENCY_PROBABILITY gate of their noise
+  (:func:`_consistent_chain`). The target's own fixes do; a ghost that teleports at every report
+  does not, so the filter cannot lock onto it (it coasts until true fixes return). The agreeing
+  fixes seed the restarted hold's motion test.
 * Delayed measurements. The posterior after every measurement of the last max_lag_s is kept; a
   late one is processed at its stamp and the later ones re-applied. Between two updates the state
   is a deterministic function of the last posterior and the elapsed time (A is constant), so this
@@ -50,6 +66,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from target_protection.core.params import TargetFilterParams
@@ -240,6 +257,7 @@ def discretize(dt: float, omega: float, speed: float, q: Vector, coupled: bool =
 _Point = tuple[float, float, float]  # a measured position (m, odom)
 _Cov = tuple[float, float, float, float, float, float]  # N's entries 00, 01, 02, 11, 12, 22 (m²)
 _Fix = tuple[float, float, float, float]  # (t s, x m, y m, per-axis variance m²) of a fix in odom
+_Fix3 = tuple[float, float, float, float, float]  # (t s, x m, y m, z m, per-axis variance m²) of a gated fix
 
 
 class _Snapshot(NamedTuple):
@@ -257,6 +275,7 @@ class _Snapshot(NamedTuple):
     resolved: bool
     rejections: int
     hold_fixes: tuple[_Fix, ...]
+    lost_fixes: tuple[_Fix3, ...]
 
 
 class _Entry(NamedTuple):
@@ -282,6 +301,7 @@ class TargetLIEKF:
         self._gate = math.inf if params.gate_probability >= 1.0 else float(chi2.ppf(params.gate_probability, 3))
         self._exit_chi2 = float(chi2.ppf(ZUPT_EXIT_PROBABILITY, 2))
         self._exit_velocity_chi2 = float(chi2.ppf(ZUPT_EXIT_VELOCITY_PROBABILITY, 2))
+        self._reinit_chi2 = float(chi2.ppf(REINIT_CONSISTENCY_PROBABILITY, 3))
         q = np.square(np.asarray(params.process_std, dtype=float))
         self._q_moving = q
         q_held = q.copy()
@@ -292,12 +312,16 @@ class TargetLIEKF:
         self._P0 = np.square(np.asarray(params.initial_std, dtype=float))
         self.counters = Counters()
         # Φ and Q_d depend only on (dt, ω̂, v̂, held): computed once per update interval.
-        self._cache: dict[int, tuple[Vector, Vector]] = {}
+        self._cache: dict[float, tuple[Vector, Vector]] = {}
         self._cache_key: tuple[float, float, bool] | None = None
         self._tmp = np.empty((6, 6))
         self._tmp69 = np.empty((6, 9))
         self._joseph_block = np.zeros((9, 9))  # blockdiag(P, R) of the Joseph update
         self._P = np.zeros((6, 6))  # the covariance at self._P_time (s), <= self._time
+        # The covariance as last written (update, restart, restore) at self._P_post_time. P at a later
+        # time is always propagated from it in one step, so that reading the covariance (a node
+        # publishing it every tick) never changes, even by rounding, what the filter computes.
+        self._P_post = np.zeros((6, 6))
         self.reset()
 
     # ----------------------------------------------------------------------------------------- API
@@ -315,13 +339,15 @@ class TargetLIEKF:
     def reset(self) -> None:
         """Forget the track and its history (the counters are kept)."""
         self._initialized = False
-        self._time = self._P_time = -math.inf
+        self._time = self._P_time = self._P_post_time = -math.inf
         self._x = self._y = self._theta = self._omega = self._speed = self._z = 0.0
         self._P[...] = np.diag(self._P0)
+        self._P_post[...] = self._P
         self._stopped = True
         self._resolved = False
         self._rejections = 0
         self._hold_fixes: tuple[_Fix, ...] = ()
+        self._lost_fixes: tuple[_Fix3, ...] = ()  # the gated fixes since the last accepted one (newest last)
         self._history: list[_Entry] = []
         self._base: _Snapshot | None = None
         self._estimate: TargetEstimate | None = None
@@ -422,15 +448,17 @@ class TargetLIEKF:
     def _snapshot(self) -> _Snapshot:
         self._materialize()  # a no-op where called now (just after an update); a snapshot must never hold a stale P
         return _Snapshot(self._time, self._x, self._y, self._theta, self._omega, self._speed, self._z,
-                         self._P.copy(), self._stopped, self._resolved, self._rejections, self._hold_fixes)
+                         self._P.copy(), self._stopped, self._resolved, self._rejections, self._hold_fixes,
+                         self._lost_fixes)
 
     def _restore(self, s: _Snapshot) -> None:
-        self._time = self._P_time = s.time
+        self._time = self._P_time = self._P_post_time = s.time
         self._x, self._y, self._theta = s.x, s.y, s.theta
         self._omega, self._speed, self._z = s.omega, s.speed, s.z
         self._P[...] = s.P
+        self._P_post[...] = s.P
         self._stopped, self._resolved, self._rejections = s.stopped, s.resolved, s.rejections
-        self._hold_fixes = s.hold_fixes
+        self._hold_fixes, self._lost_fixes = s.hold_fixes, s.lost_fixes
 
     def _prune(self) -> None:
         """Drop history older than max_lag_s; the newest dropped posterior becomes the base."""
@@ -461,29 +489,38 @@ class TargetLIEKF:
         self._theta = wrap_angle(theta + dtheta)
 
     def _materialize(self) -> None:
-        """Bring P up to :attr:`time` from when it was last: P ← Φ P Φᵀ + Q_d over the whole interval (A constant)."""
-        dt = self._time - self._P_time
-        if not (dt > 0.0 and self._initialized):
+        """Bring P up to :attr:`time` from the last written covariance: P ← Φ P_post Φᵀ + Q_d over the
+        whole interval (exact: A is constant between writes)."""
+        if self._P_time == self._time or not self._initialized:
+            return
+        dt = self._time - self._P_post_time
+        if not dt > 0.0:
+            self._P[...] = self._P_post
+            self._P_time = self._time
             return
         omega, speed, held = self._omega, self._speed, self._stopped
         key = (omega, speed, held)
         if key != self._cache_key:
             self._cache.clear()
             self._cache_key = key
-        # Reads at a fixed rate give intervals equal up to the rounding of the stamps (~1e-14 s at
-        # t ~ 100 s): reuse Φ, Q_d within 1 ps (relative error < 1e-10).
-        slot = round(dt * 1e12)
-        cached = self._cache.get(slot)
+        # Keyed on the exact interval: reusing Φ, Q_d for a merely close one would make the result
+        # depend on which intervals were computed before (on who read the covariance when).
+        cached = self._cache.get(dt)
         if cached is None:
             if len(self._cache) >= 4:  # odd intervals (late measurements, irregular reads): keep it small
                 self._cache.clear()
             cached = discretize(dt, omega, speed, self._q_held if held else self._q_moving, coupled=not held)
-            self._cache[slot] = cached
+            self._cache[dt] = cached
         Phi, Qd = cached
         P = self._P
-        Phi.dot(P, out=self._tmp).dot(Phi.T, out=P)
+        Phi.dot(self._P_post, out=self._tmp).dot(Phi.T, out=P)
         P += Qd
         self._P_time = self._time
+
+    def _commit(self) -> None:
+        """P (at :attr:`time`, just written) becomes the covariance later times are propagated from."""
+        self._P_post[...] = self._P
+        self._P_post_time = self._P_time = self._time
 
     # ---------------------------------------------------------------------------------- update
 
@@ -512,10 +549,19 @@ class TargetLIEKF:
         self._stopped = True
         self._resolved = False
         self._rejections = 0
+        self._lost_fixes = ()
         self._hold_fixes = ((self._time, point[0], point[1], 0.5 * (n00 + n11)),)
+        self._commit()
 
     def _correct(self, point: _Point, cov: _Cov) -> UpdateResult:
-        """Process one measurement at the current time (the state is the prior at its stamp)."""
+        """Process one measurement at the current time (the state is the prior at its stamp); whatever
+        it wrote to P (update, hold entry or exit, restart) is committed."""
+        result = self._measure(point, cov)
+        self._commit()
+        return result
+
+    def _measure(self, point: _Point, cov: _Cov) -> UpdateResult:
+        """The body of :meth:`_correct`."""
         self._materialize()
         if self._stopped:
             # Every fix of a hold counts for the motion test, gated ones included: a target that
@@ -551,11 +597,21 @@ class TargetLIEKF:
         nis = z0 * w0 + z1 * w1 + z2 * w2
         if nis > self._gate:
             self._rejections += 1
+            gated = (self._time, point[0], point[1], point[2], (cov[0] + cov[3] + cov[5]) / 3.0)
+            self._lost_fixes = (*self._lost_fixes[1 - LOST_FIXES_KEPT:], gated)
             if self._rejections < self._params.lost_after_rejections:
                 return UpdateResult(False, nis, "gated", False)
+            # Lost: restart only on fixes that agree with each other, never on a teleporting ghost.
+            chain = _consistent_chain(self._lost_fixes, self._params.reinit_consistent_fixes,
+                                      self._params.max_speed, self._reinit_chi2)
+            if chain is None:
+                return UpdateResult(False, nis, "gated", False)
             self._start(point, cov)
+            # The agreeing fixes seed the motion test: a target that drove off is followed at once.
+            self._hold_fixes = tuple((t, x, y, var) for t, x, y, _, var in chain)
             return UpdateResult(True, nis, None, True)
         self._rejections = 0
+        self._lost_fixes = ()
         # K = P Hᵀ S⁻¹, δ = K z = P Hᵀ (S⁻¹ z); Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, computed
         # as G B Gᵀ with G = [I − KH | K], B = blockdiag(P, R). ndarray.dot: numpy's matmul costs
         # ~3× more per call on 6×6 operands.
@@ -611,22 +667,37 @@ class TargetLIEKF:
     def _leave_hold_if_moving(self) -> None:
         """Motion test of a held track; on motion, restart heading, speed, yaw rate and position.
 
-        Motion is declared when the mean displacement of the newest ZUPT_EXIT_FIXES fixes from the
-        held position (each clipped at ZUPT_EXIT_CLIP_SIGMAS σ, so that a lone outlier cannot pass)
-        exceeds the χ²(2) quantile ZUPT_EXIT_PROBABILITY, or when the velocity of a line fitted to
-        the fixes of the last ZUPT_FIT_WINDOW_S is significant at ZUPT_EXIT_VELOCITY_PROBABILITY
-        (a held position with large process noise follows a slow start). The fit gives the new
-        velocity and the current position; its heading replaces the filter's when the filter has
-        none, when the fit is the more certain, or when the two disagree beyond 3σ (an in-place
-        rotation during the stop).
+        A line is fitted robustly to the fixes of the last ZUPT_FIT_WINDOW_S, or if they are too few
+        of the last ZUPT_FIT_LONG_WINDOW_S (:func:`_line_fit`: the fixes inconsistent with it left
+        out, no line faster than max_speed); without one, the track stays held. Motion is declared
+        when the mean displacement of the newest ZUPT_EXIT_FIXES of the line's fixes from the held
+        position (each clipped at ZUPT_EXIT_CLIP_SIGMAS σ) exceeds the χ²(2) quantile
+        ZUPT_EXIT_PROBABILITY, or when the line's velocity is significant at
+        ZUPT_EXIT_VELOCITY_PROBABILITY (a held position with large process noise follows a slow
+        start). The fit gives the new velocity and the current position; its heading replaces the
+        filter's when the filter has none, when the fit is the more certain, or when the two
+        disagree beyond 3σ (an in-place rotation during the stop). No exit to a line the target
+        could not have reached from the held position at max_speed within the fitted span (with
+        the χ²(2) ZUPT_EXIT_VELOCITY_PROBABILITY margin of the two positions' noise).
         """
         fixes = self._hold_fixes
         if len(fixes) < ZUPT_EXIT_FIXES:
             return
+        fit = _line_fit(fixes, self._time - ZUPT_FIT_WINDOW_S, self._params.max_speed)
+        if fit is None and len(fixes) > ZUPT_FIT_MIN_FIXES:
+            fit = _line_fit(fixes, self._time - ZUPT_FIT_LONG_WINDOW_S, self._params.max_speed)
+        if fit is None:
+            return
+        ux, uy, var_u, px, py, var_c, used = fit
         P = self._P
         var_p = 0.5 * (P[0, 0] + P[1, 1])
+        # A target that drove off left the held position at most max_speed ago over the fitted span: a line
+        # farther off is a majority of fakes (a steady spoof) or a loss, for the gate and re-initialization.
+        jump = math.hypot(px - self._x, py - self._y) - self._params.max_speed * (self._time - used[0][0])
+        if jump > 0.0 and jump * jump > self._exit_velocity_chi2 * (var_c + var_p):
+            return
         sx = sy = s_var = 0.0
-        for _, x, y, var in fixes[-ZUPT_EXIT_FIXES:]:
+        for _, x, y, var in used[-ZUPT_EXIT_FIXES:]:
             ex, ey = x - self._x, y - self._y
             norm = math.hypot(ex, ey)
             limit = ZUPT_EXIT_CLIP_SIGMAS * math.sqrt(var + var_p)
@@ -637,10 +708,6 @@ class TargetLIEKF:
             s_var += var
         k = ZUPT_EXIT_FIXES
         displaced = (sx * sx + sy * sy) / (k * k) > self._exit_chi2 * (s_var / (k * k) + var_p)
-        fit = _line_fit(fixes, self._time - ZUPT_FIT_WINDOW_S)
-        if fit is None:
-            return
-        ux, uy, var_u, px, py, var_c, _ = fit
         speed2 = ux * ux + uy * uy
         moving = displaced or speed2 > self._exit_velocity_chi2 * var_u
         if not moving or speed2 <= 0.0:
@@ -671,9 +738,24 @@ class TargetLIEKF:
 ZUPT_EXIT_FIXES = 3  # newest fixes whose mean displacement decides "moving"
 ZUPT_EXIT_PROBABILITY = 0.95  # χ²(2) quantile of that displacement (5.99)
 ZUPT_EXIT_CLIP_SIGMAS = 2.5  # each fix's displacement is clipped at this many σ
-ZUPT_FIT_WINDOW_S = 0.5  # s of fixes fitted by a line to restart the motion states
+# s of fixes fitted by a line to restart the motion states; the longer window only when the shorter has
+# too few consistent fixes (30 % dropout, one report in two spoofed): it lags an accelerating start
+# (restart speed bias −0.09 m/s against −0.02 m/s over 40 starts from rest), so it is not the first choice.
+ZUPT_FIT_WINDOW_S = 0.5
+ZUPT_FIT_LONG_WINDOW_S = 0.8
+ZUPT_FIT_MIN_FIXES = 4  # consistent fixes a line needs (then one outlier among them stands out)
 ZUPT_EXIT_VELOCITY_PROBABILITY = 0.999  # χ²(2) quantile of the fitted velocity (13.8)
-ZUPT_FIXES_KEPT = 8  # fixes of a hold remembered (>= the fit window at 10 Hz)
+ZUPT_FIXES_KEPT = 12  # fixes of a hold remembered (>= the fit window at 10 Hz, with room for faster sensors)
+# A fix is inconsistent with a line when its squared 2D residual exceeds this many times its per-axis
+# variance (over its share 1 − h of the noise for a fitted line): about 4σ per axis.
+FIT_OUTLIER_SCORE = 32.0
+# Re-initialization of a lost track (TargetFilterParams.reinit_consistent_fixes, max_speed).
+LOST_FIXES_KEPT = 8  # gated fixes remembered for the consistency test
+REINIT_WINDOW_S = 1.0  # s: the agreeing fixes lie within this of the newest (max_speed motion grows with it)
+REINIT_CONSISTENCY_PROBABILITY = 0.999  # χ²(3) quantile of the fixes' disagreement beyond plausible motion
+# m/s²: the agreeing fixes may bend off a straight line this much (SPEC §7: Target 1's teleop steps reach
+# ~1.2 m/s², Target 2's controller 1 m/s²)
+REINIT_MAX_ACCELERATION = 2.0
 
 
 def _isolate(P: Vector, i: int, variance: float) -> None:
@@ -683,30 +765,117 @@ def _isolate(P: Vector, i: int, variance: float) -> None:
     P[i, i] = variance
 
 
-def _line_fit(fixes: tuple[_Fix, ...], since: float) -> tuple[float, float, float, float, float, float, int] | None:
-    """Least-squares constant-velocity line through the fixes at t >= since (odom, m and s).
+def _line_fit(fixes: tuple[_Fix, ...], since: float, max_speed: float
+              ) -> tuple[float, float, float, float, float, float, list[_Fix]] | None:
+    """Robust least-squares constant-velocity line through the fixes at t >= since (odom, m and s).
 
-    Returns (u_x, u_y, var_u, x, y, var_c, n): velocity m/s and its per-axis variance m²/s², the
-    line's position at the newest fix's time with its per-axis variance m², and the number of
-    fixes used; None with fewer than 4 (so that one outlier can always be recognised): the one
-    whose residual most exceeds 4σ of its own spread (the leverage of a fix at the window's end
-    lets it pull the line) is dropped and the line refitted.
+    Returns (u_x, u_y, var_u, x, y, var_c, used): velocity m/s and its per-axis variance m²/s², the
+    line's position at the newest fix's time with its per-axis variance m², and the fixes it rests
+    on (time order). If a fix is inconsistent with the least-squares line (FIT_OUTLIER_SCORE), the
+    line is found again by a consensus over all pairs of fixes (:func:`_consensus`: robust to half
+    of them or more being outliers that do not agree with each other, a ghost teleporting at every
+    report) and refitted on the consistent ones, the worst dropped while one is still inconsistent
+    (several outliers pull a least-squares line, so that dropping only the worst one is not enough).
+    None with fewer than ZUPT_FIT_MIN_FIXES consistent fixes, or for a line faster than
+    ``max_speed`` m/s: a restart at an impossible speed would lose the track.
     """
     used = [f for f in fixes if f[0] >= since - 1e-9]
-    fit = _least_squares(used) if len(used) >= 4 else None
+    if len(used) < ZUPT_FIT_MIN_FIXES:
+        return None
+    fit = _least_squares(used)
+    if fit is not None and max(fit[-1]) > FIT_OUTLIER_SCORE * fit[-2]:
+        used = _consensus(used, max_speed)
+        fit = _least_squares(used) if len(used) >= ZUPT_FIT_MIN_FIXES else None
+        while fit is not None:
+            scores = fit[-1]
+            worst = max(range(len(used)), key=scores.__getitem__)
+            if scores[worst] <= FIT_OUTLIER_SCORE * fit[-2]:
+                break
+            del used[worst]
+            fit = _least_squares(used) if len(used) >= ZUPT_FIT_MIN_FIXES else None
     if fit is None:
         return None
-    scores, n = fit[-1], len(used)
-    worst = max(range(n), key=scores.__getitem__)
-    if scores[worst] > 16.0 * 2.0 * fit[-2]:
-        del used[worst]
-        fit = _least_squares(used)
-        if fit is None:
-            return None
     t_mean, x_mean, y_mean, ux, uy, stt, var_fix, _ = fit
+    if ux * ux + uy * uy > max_speed * max_speed:
+        return None
     t_end = fixes[-1][0] - t_mean
     var_c = var_fix * (1.0 / len(used) + t_end * t_end / stt)
-    return ux, uy, var_fix / stt, x_mean + ux * t_end, y_mean + uy * t_end, var_c, len(used)
+    return ux, uy, var_fix / stt, x_mean + ux * t_end, y_mean + uy * t_end, var_c, used
+
+
+_PAIRS: dict[int, tuple[NDArray[np.intp], NDArray[np.intp]]] = {}  # n → index arrays (i < j) of all pairs
+
+
+def _consensus(used: list[_Fix], max_speed: float) -> list[_Fix]:
+    """The fixes consistent with the best line through two of them (MSAC), in time order.
+
+    Every pair of fixes (i, j) at distinct times defines a line, unless it is faster than
+    ``max_speed`` beyond the pair's noise; a fix's score is its squared 2D residual from the line
+    over its per-axis variance, capped at FIT_OUTLIER_SCORE, and the pair of least total score wins
+    (most consistent fixes, then the tightest). Its fixes within the cap are returned (the pair's
+    own included); none when no pair is plausible. Vectorized over the pairs (n ≤ ZUPT_FIXES_KEPT).
+    """
+    n = len(used)
+    pairs = _PAIRS.get(n)
+    if pairs is None:
+        pairs = _PAIRS[n] = np.triu_indices(n, 1)
+    i, j = pairs
+    t, x, y, var = np.array(used).T
+    dt = t[j] - t[i]
+    dx, dy = x[j] - x[i], y[j] - y[i]
+    plausible = dt > 1e-9
+    dt = np.where(plausible, dt, 1.0)
+    excess = np.maximum(np.hypot(dx, dy) - max_speed * dt, 0.0)
+    plausible &= excess * excess <= FIT_OUTLIER_SCORE * (var[i] + var[j])
+    if not plausible.any():
+        return []
+    along = (t[None, :] - t[i, None]) / dt[:, None]  # (pairs, n): 0 at fix i, 1 at fix j
+    rx = x[None, :] - x[i, None] - along * dx[:, None]
+    ry = y[None, :] - y[i, None] - along * dy[:, None]
+    score = np.minimum((rx * rx + ry * ry) / var[None, :], FIT_OUTLIER_SCORE)
+    cost = np.where(plausible, score.sum(axis=1), np.inf)
+    keep = score[int(np.argmin(cost))] < FIT_OUTLIER_SCORE
+    return [fix for fix, kept in zip(used, keep.tolist(), strict=True) if kept]
+
+
+def _consistent_chain(fixes: tuple[_Fix3, ...], count: int, max_speed: float, gate: float) -> list[_Fix3] | None:
+    """The newest fix and ``count`` − 1 earlier ones of one plausible motion (time order), or None.
+
+    Collected greedily from the newest back within REINIT_WINDOW_S, skipping fixes that do not fit (a
+    true fix between ghosts still counts): a fix joins if it agrees with every one taken
+    (:func:`_agree`: no faster than ``max_speed`` m/s) and, from the third on, if the one taken before
+    lies on the constant-velocity line between it and the next (:func:`_on_line`). The line test is what
+    stops ghosts confined near the target, which a speed bound over up to a second does not separate;
+    ``gate`` is the χ²(3) quantile both tests use.
+    """
+    newest = fixes[-1]
+    chain = [newest]  # newest first
+    for fix in reversed(fixes[:-1]):
+        if len(chain) >= count or newest[0] - fix[0] > REINIT_WINDOW_S:
+            break
+        if (all(_agree(fix, other, max_speed, gate) for other in chain)
+                and (len(chain) < 2 or _on_line(fix, chain[-1], chain[-2], gate))):
+            chain.append(fix)
+    return chain[::-1] if len(chain) >= count else None
+
+
+def _on_line(a: _Fix3, b: _Fix3, c: _Fix3, gate: float) -> bool:
+    """Fix b (t_a < t_b < t_c) lies on the line from a to c, within the χ²(3) ``gate`` of the noise of its
+    residual plus the chord deviation a_max T²/8 of a target accelerating at REINIT_MAX_ACCELERATION."""
+    span = c[0] - a[0]
+    if not span > 0.0:
+        return False
+    f = (b[0] - a[0]) / span
+    rx, ry, rz = (b[i] - a[i] - f * (c[i] - a[i]) for i in (1, 2, 3))
+    excess = max(0.0, math.sqrt(rx * rx + ry * ry + rz * rz) - 0.125 * REINIT_MAX_ACCELERATION * span * span)
+    return excess * excess <= gate * (b[4] + (1.0 - f) ** 2 * a[4] + f * f * c[4])
+
+
+def _agree(a: _Fix3, b: _Fix3, max_speed: float, gate: float) -> bool:
+    """Two fixes (t, x, y, z, per-axis variance) could be of one target moving at <= max_speed (m/s)."""
+    excess = max(0.0, math.sqrt((a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2 + (a[3] - b[3]) ** 2)
+                 - max_speed * abs(a[0] - b[0]))
+    return excess * excess <= gate * (a[4] + b[4])
 
 
 def _least_squares(used: list[_Fix]) -> tuple[float, float, float, float, float, float, float, list[float]] | None:

@@ -2,8 +2,20 @@
 
 Phases: TAKEOFF → PHASE1 → TRANSITION (attack) → PHASE2 → NEUTRALIZATION → DONE, and
 TRANSITION (return) → PHASE1. Inputs are this Defender's own: its odometry position, its Target 1 estimate,
-this scan's measured intruder point and its Target 2 filter estimate, all in its ``odom`` frame (m), at time
-``t`` (s). No clock is read; no other Defender is consulted.
+this scan's intruder point as accepted by its Target 2 filter and that filter's estimate, all in its ``odom``
+frame (m), at time ``t`` (s). No clock is read; no other Defender is consulted.
+
+The intruder point is evidence only if the Target 2 track accepted it (the brain passes None otherwise):
+the first fix of a track, or one inside the track's χ² gate against its own prediction. So persistence
+counts *consistent* reports: a single fake report, a burst, or a stream of fakes that teleport, is gated by
+a track following the real attacker (tracked from where it is first seen; sensing range is unlimited by
+default) and never counts; without a track, a lone fake starts one but the fakes after it do not agree
+with it, and the track re-initializes only on fixes that agree with each other
+(:mod:`target_protection.core.liekf`). A real attacker's reports are accepted as they come, so the
+detection latency is unchanged. What still pulls the swarm away is a fake that behaves like a target: a
+steady one of ``detect_scans`` scans if no track is running (a first detection), of
+``lost_after_rejections + detect_scans − 1`` scans (7 by default) against a running track, which it must
+first take over.
 
 Zones are horizontal (cylindrical) distances of Target 2 from the *estimated* Target 1, so an attacker at
 altitude cannot slip over them: yellow ``r_detec``, red ``r_safe``.
@@ -11,18 +23,18 @@ altitude cannot slip over them: yellow ``r_detec``, red ``r_safe``.
 Rules, evaluated at every :meth:`PhaseManager.update` (at most one transition per update):
 
 * TAKEOFF → PHASE1 when the brain reports the hover height reached.
-* Detection (PHASE1, and TRANSITION while returning): on the *measured* intruder points of the scans.
-  ``detect_scans`` in-zone scans with no out-of-zone measurement between them, the last ``detect_scans`` of
-  them spanning at most ``detect_window_s``. A scan without an intruder measurement neither counts nor
-  breaks the run (dropouts), so one noisy or spoofed point — or a burst shorter than the persistence — never
-  pulls the swarm away.
+* Detection (PHASE1, and TRANSITION while returning): on the *accepted* intruder points of the scans.
+  ``detect_scans`` in-zone scans with no out-of-zone point between them, the last ``detect_scans`` of
+  them spanning at most ``detect_window_s``. A scan without an accepted intruder point neither counts nor
+  breaks the run (dropouts, gated reports), so one noisy or spoofed point — or a burst shorter than the
+  persistence — never pulls the swarm away.
 * TRANSITION (attack) → PHASE2 once the Defender is within ``arrival_factor·r_min`` (horizontal) of Target
   2's estimate.
 * Red zone (TRANSITION attack, PHASE2) → NEUTRALIZATION, latched: decided on Target 2's *estimate* (its
   filter gates outliers, so one spoofed point cannot trigger it); without an estimate, no decision.
 * Leaving (TRANSITION attack, PHASE2): Target 2 beyond ``r_detec + zone_hysteresis`` for the same
-  persistence as detection — per scan, on the measured point, or on the estimate when the scan has no
-  measurement; a point inside ``r_detec + zone_hysteresis`` resets the run. Lost: no intruder measurement for
+  persistence as detection — per scan, on the accepted point, or on the estimate when the scan has none; a
+  point inside ``r_detec + zone_hysteresis`` resets the run. Lost: no accepted intruder point for
   ``intruder_lost_timeout_s``. Either → TRANSITION (return).
 * TRANSITION (return) → PHASE1 once within ``arrival_factor·r_min`` (horizontal) of estimated Target 1.
   A later attack is detected again, also during the flight back (→ TRANSITION attack).
@@ -67,7 +79,7 @@ class MissionInputs(NamedTuple):
     t: float  # s
     scan: bool  # True at a sensor scan (persistence counts scans)
     target_ground_xy: Vector | None  # estimated Target 1 horizontal position, m
-    intruder_measured: Vector | None  # this scan's intruder point (R m + p), m; None if not seen
+    intruder_measured: Vector | None  # this scan's intruder point (R m + p), m, if the Target 2 track accepted it
     intruder_estimate: Vector | None  # Target 2 filter position, m; None without a track
     own_position: Vector  # (3,), m
     takeoff_complete: bool  # the brain's judgement (altitude reached)
@@ -117,7 +129,7 @@ class PhaseManager:
         self.transitions: list[Transition] = []
         self._detection = _Persistence(mission.detect_scans, mission.detect_window_s)
         self._leaving = _Persistence(mission.detect_scans, mission.detect_window_s)
-        self._last_seen = -math.inf  # s: time of the latest intruder measurement
+        self._last_seen = -math.inf  # s: time of the latest (accepted) intruder point
 
     @property
     def returning(self) -> bool:

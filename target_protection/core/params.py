@@ -37,7 +37,15 @@ class TargetFilterParams:
     process_std: tuple[float, ...] = (0.015, 0.015, 0.1, 0.9, 0.1, 1e-4)
     measurement_std: float = 0.02
     gate_probability: float = 0.999  # χ²(3) quantile for NIS gating; 1.0 disables gating
-    lost_after_rejections: int = 5  # consecutive gated updates before re-initialization
+    # Consecutive gated updates before re-initialization, which then also needs reinit_consistent_fixes of
+    # the newest gated fixes to agree with each other (within noise and max_speed motion), so that a
+    # teleporting ghost never restarts the track (liekf.py). With that guard a short run is safe: 3 (was 5)
+    # recovers sooner from a maneuver the filter lost (dropout Phase 1 RMSE −2 % on seeds 1000–1031).
+    lost_after_rejections: int = 3
+    reinit_consistent_fixes: int = 3
+    # m/s: fastest plausible target (3D): a line fit leaving a hold faster than this is refused, and it
+    # bounds the motion between the fixes that restart a lost track. SPEC §7 Target 1 drives <= 0.36 m/s.
+    max_speed: float = 1.0
     max_lag_s: float = 0.5  # oldest measurement (relative to the filter's time) still processed
     future_tolerance_s: float = 1e-3  # stamps further ahead than this are refused
     zupt_enabled: bool = True
@@ -53,6 +61,11 @@ class TargetFilterParams:
         require_positive("measurement_std", self.measurement_std)
         require_range("gate_probability", self.gate_probability, 0.5, 1.0)
         require_int_at_least("lost_after_rejections", self.lost_after_rejections, 1)
+        require_int_at_least("reinit_consistent_fixes", self.reinit_consistent_fixes, 1)
+        if self.reinit_consistent_fixes > self.lost_after_rejections:
+            raise ParameterError("reinit_consistent_fixes", f"must be <= lost_after_rejections "
+                                 f"({self.lost_after_rejections}), got {self.reinit_consistent_fixes}")
+        require_positive("max_speed", self.max_speed)
         require_positive("max_lag_s", self.max_lag_s)
         require_non_negative("future_tolerance_s", self.future_tolerance_s)
         require_bool("zupt_enabled", self.zupt_enabled)
@@ -65,11 +78,21 @@ def _aerial_filter() -> TargetFilterParams:
     """Target 2 profile: covariance relaxation of x, y and z_g (SPEC §3, paper §III-C): position noise
     twice the ground profile's and z_g 700× (the attacker's altitude steps), no ZUPT. Tuned on seeds
     1000–1015 of ``paper`` (Phase 2 RMSE 0.0325 m with (0.1, 0.1, 0.5, 0.5, 0.3, 0.2), 0.0259 m with
-    these; max |ε_z| unchanged at 0.055 m) and checked on 1016–1049 (success 34/34)."""
+    these; max |ε_z| unchanged at 0.055 m) and checked on 1016–1049 (success 34/34). Plausible speed:
+    twice the SPEC §7 vehicle limit (1 m/s, as the Defenders'). Re-initialized after 5 gated updates:
+    the detection counts the track's accepted reports (mission.py), so that a steady fake replacing
+    the attacker's reports pulls the swarm only from its 7th scan (the 5th restarts the track on it,
+    the 6th and 7th agree with it)."""
     return TargetFilterParams(
         initial_std=(1.0, 1.0, math.pi, 0.5, 0.3, 0.2),
         process_std=(0.03, 0.03, 0.2, 0.3, 0.1, 0.07),
         zupt_enabled=False,
+        max_speed=2.0,
+        # A steady fake must persist longer to take over the track; 4 agreeing fixes for a restart: ghosts
+        # confined to the yellow zone make a false 3-fix chain at ~1 % of attempts (a fix's 2 m/s motion
+        # bound over a second hardly separates them), a 4-fix one at ~0.005 % (liekf.py)
+        lost_after_rejections=5,
+        reinit_consistent_fixes=4,
     )
 
 
@@ -91,6 +114,7 @@ class PhaseFilterParams:
     measurement_std: float = 0.02  # m per axis, raw relative measurements (builds R from geometry)
     min_radius: float = 0.05  # m: scans with a Defender closer than this to the target give no gap update
     gap_guard: float = 0.05  # rad: gaps are kept in [gap_guard, 2π − gap_guard]
+    radial_band: float = 0.0  # m: if > 0, neighbours are the friendlies within this of the own radius (measure_gaps)
 
     def validate(self) -> None:
         require_positive("initial_std", self.initial_std)
@@ -101,6 +125,7 @@ class PhaseFilterParams:
         require_positive("measurement_std", self.measurement_std)
         require_positive("min_radius", self.min_radius)
         require_range("gap_guard", self.gap_guard, 1e-6, 0.5)
+        require_non_negative("radial_band", self.radial_band)
 
 
 @dataclass(frozen=True)
@@ -115,6 +140,12 @@ class EncirclementParams:
     omega_min: float = 0.0
     omega_max: float = 3.0
     phase_servo_limit: float = 0.2  # rad: waypoint phase at most this far from the measured phase
+    # m: waypoint radius at most this far from the measured radius while the Defender is off the circle, so
+    # that it closes in at a bounded radial speed and keeps speed for spreading (0 = off: straight to r_i)
+    approach_limit: float = 0.0
+    # m: the waypoint is pushed away from every seen Defender closer than this (horizontally) by the shortfall,
+    # a safety margin under the phase law, which sees only angles (0 = off)
+    separation: float = 0.0
     height_over_ground: float = 0.5  # h above ẑ_g of Target 1
     height_over_intruder: float = 0.0  # h above Target 2's estimated altitude
 
@@ -128,6 +159,8 @@ class EncirclementParams:
         require_non_negative("omega_min", self.omega_min)
         require_positive("omega_max", self.omega_max)
         require_range("phase_servo_limit", self.phase_servo_limit, 0.0, math.pi)
+        require_non_negative("approach_limit", self.approach_limit)
+        require_non_negative("separation", self.separation)
         if self.omega_min > self.omega_max:
             raise ParameterError("omega_min", "must be <= omega_max")
         require_non_negative("height_over_ground", self.height_over_ground)
@@ -162,6 +195,12 @@ class FlockingParams:
     # rad: the γ goal's bearing turns toward the middle of the free arc by at most max(this, arccos(r/ρ));
     # 0 disables the spreading (goal on the own bearing)
     rim_max_turn: float = math.pi / 4
+    # Spread by rank (large swarms): the goal bearing is this Defender's rank among the bearings of all seen
+    # Defenders, mapped evenly onto the circle, instead of the middle of its local free arc (flocking.py)
+    rim_rank: bool = False
+    # ... whose slots turn at rim_rank_turn_gain·‖v_goal‖/r: with k_ω (encirclement) they keep up with the
+    # Defenders already encircling the goal, which turn at ω_d = k_ω ‖v_t‖/r
+    rim_rank_turn_gain: float = 1.1
 
     def validate(self) -> None:
         for key in ("spacing", "sigma_epsilon", "action_a", "action_b", "c1_alpha", "c2_alpha",
@@ -176,6 +215,8 @@ class FlockingParams:
         require_range("velocity_gain", self.velocity_gain, 1e-6, 1.0)
         require_non_negative("response_time", self.response_time)
         require_range("rim_max_turn", self.rim_max_turn, 0.0, math.pi)
+        require_bool("rim_rank", self.rim_rank)
+        require_non_negative("rim_rank_turn_gain", self.rim_rank_turn_gain)
 
 
 @dataclass(frozen=True)
@@ -215,6 +256,29 @@ class MissionParams:
 
 
 @dataclass(frozen=True)
+class YawParams:
+    """Heading control (brain.py): where the body x axis, and with it a limited field of view, points.
+
+    Angles rad, distances m. The turn itself is rate-limited by the vehicle (its yaw loop).
+    """
+
+    enabled: bool = True  # False: commands carry no yaw set-point and the heading stays where it started
+    field_of_view: float = 2.0 * math.pi  # full horizontal angle the own sensor sees about body x (2π: all round)
+    fov_margin: float = 0.26  # kept between a target that must stay in view and the field of view's edge (15°)
+    min_distance: float = 0.1  # horizontally closer than this to what it looks at, the yaw set-point is held
+    search_lead: float = 1.5  # with nothing to look at yet, the set-point leads the heading by this: it turns
+    sweep_period_s: float = 2.0  # s: period of the view's sweep for hidden neighbours (brain._neighbour_offset)
+
+    def validate(self) -> None:
+        require_bool("enabled", self.enabled)
+        require_range("field_of_view", self.field_of_view, 1e-3, 2.0 * math.pi)
+        require_range("fov_margin", self.fov_margin, 0.0, 0.5 * self.field_of_view)
+        require_positive("min_distance", self.min_distance)
+        require_range("search_lead", self.search_lead, 1e-3, math.pi)
+        require_positive("sweep_period_s", self.sweep_period_s)
+
+
+@dataclass(frozen=True)
 class DefenderParams:
     """Everything one Defender's brain is configured with."""
 
@@ -226,6 +290,7 @@ class DefenderParams:
     flocking: FlockingParams = field(default_factory=FlockingParams)
     neutralization: NeutralizationParams = field(default_factory=NeutralizationParams)
     mission: MissionParams = field(default_factory=MissionParams)
+    yaw: YawParams = field(default_factory=YawParams)
 
     @property
     def dt(self) -> float:
@@ -235,7 +300,7 @@ class DefenderParams:
     def validate(self) -> None:
         require_range("control_rate_hz", self.control_rate_hz, 1.0, 1000.0)
         for name in ("target_ground", "target_aerial", "phase_filter", "encirclement", "flocking",
-                     "neutralization", "mission"):
+                     "neutralization", "mission", "yaw"):
             try:
                 getattr(self, name).validate()
             except ParameterError as error:

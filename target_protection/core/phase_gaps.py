@@ -18,6 +18,10 @@ Decisions (beyond the paper):
 * **Association.** No labels: each scan, every friendly is projected on the circle around the target
   and its CCW angle ``a`` from the ego's radial vector is taken; the leader has the smallest ``a``,
   the follower the largest (smallest CW angle). A lost or added Defender changes them at once.
+  Large swarms may restrict the neighbours to a radial band around the own radius
+  (``radial_band``, see :func:`measure_gaps`): when a swarm of 100 gathers round Target 2, those
+  still flying to their places outside the circle would otherwise crowd the gaps of those on it.
+  The association is one pass over the friendlies, O(k) per scan.
 * **Measurement noise.** z is linearized in the three raw vectors it uses (each σ² I₃): with
   g(v) = perp(v)/|v|² the gradient of a vector's angle, δd_ahead = g_k·δf_k + (g_i − g_k)·δt and
   δd_behind = −g_j·δf_j + (g_j − g_i)·δt, δt the shared target-vector noise. Hence
@@ -106,14 +110,17 @@ def _wrap_pi(angle: float) -> float:
 
 
 def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: float,
-                 min_radius: float) -> GapMeasurement | None:
+                 min_radius: float, radial_band: float = 0.0) -> GapMeasurement | None:
     """Gaps to the leader and the follower from one scan (SPEC §4).
 
     target_rel: (3,) m, R m_it (the target relative to the ego, odom orientation).
     friendlies_rel: (k, 3) m, R m_if of every friendly seen, unlabelled, any order.
     measurement_std: σ of each raw relative measurement per axis, m. min_radius: m.
+    radial_band: m; if > 0, only friendlies whose horizontal distance from the target is within this of
+    the ego's count as neighbours (a large swarm: Defenders still flying round outside the circle to
+    their places are not on it yet, and projecting them onto it would crowd the gaps of those that are).
 
-    Returns None when no friendly is seen, when any input is non-finite, when the ego, the leader
+    Returns None when no friendly is seen (in the band), when any input is non-finite, when the ego, the leader
     or the follower is within ``min_radius`` (horizontally) of the target (its phase is
     ill-defined), or when a friendly lies exactly on the ego's radial ray (no ordering).
     """
@@ -124,6 +131,18 @@ def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: fl
     ix, iy = -tx, -ty  # v_i = −R m_it: target → ego
     ri2 = ix * ix + iy * iy
     count = len(friendlies_rel)
+    # Squared radii (around the target) of the band of friendlies that count as neighbours.
+    inner2, outer2 = 0.0, math.inf
+    if radial_band > 0.0:
+        own_radius = math.sqrt(ri2)
+        inner2, outer2 = max(0.0, own_radius - radial_band) ** 2, (own_radius + radial_band) ** 2
+        if count > _LOOP_MAX_FRIENDLIES:
+            if not np.isfinite(friendlies_rel).all():
+                return None
+            dx, dy = friendlies_rel[:, 0] - tx, friendlies_rel[:, 1] - ty
+            radii2 = dx * dx + dy * dy
+            friendlies_rel = friendlies_rel[(radii2 >= inner2) & (radii2 <= outer2)]
+            count = len(friendlies_rel)
     if count == 0:
         return None
     # CCW angle a ∈ [0, 2π] of each v_f = R m_if − R m_it from v_i, as π + atan2(−cross, −dot):
@@ -131,16 +150,21 @@ def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: fl
     if count <= _LOOP_MAX_FRIENDLIES:
         a_k, a_j = 7.0, -1.0
         kx = ky = jx = jy = total = 0.0
+        kept = 0
         for row in friendlies_rel.tolist():
             fx, fy = row[0] - tx, row[1] - ty
             total += row[0] + row[1] + row[2]
+            if not inner2 <= fx * fx + fy * fy <= outer2:
+                continue  # off the band (a NaN row too: the total catches it)
+            kept += 1
             a = math.pi + math.atan2(iy * fx - ix * fy, -(ix * fx + iy * fy))
             if a < a_k:
                 a_k, kx, ky = a, fx, fy
             if a > a_j:
                 a_j, jx, jy = a, fx, fy
-        if not math.isfinite(total):
+        if not math.isfinite(total) or kept == 0:
             return None
+        count = kept
     else:
         if not math.isfinite(friendlies_rel.sum()):
             return None

@@ -64,7 +64,7 @@ from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlu
 from rosbags.rosbag2.storage_mcap import McapWriter, decompress
 
 from target_protection.analysis.consistency import consistency_sample
-from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate
+from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, sample_defender
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.params import DefenderParams
 from target_protection.core.types import Command, Odometry, Phase, SensorScan
@@ -1289,7 +1289,7 @@ def replay_offline(path: str | Path, params: DefenderParams | None = None, *, ma
         replay.store(grid, truth.present[:, i], max_age_ns)
         consistency += replay.consistency
         log.transitions += [{**tr.as_dict(), "defender": ns} for tr in replay.brain.mission.transitions]
-        log.counters[ns] = {**replay.brain.counters.counts, **replay.brain.ground.counters.counts}
+        log.counters[ns] = replay.brain.rejections()
     consistency.sort(key=lambda row: (row[0], row[1]))
     log.consistency = np.array(consistency, dtype=float).reshape(-1, 4)
     log.wall_time_s = time.perf_counter() - started
@@ -1335,19 +1335,18 @@ class _Replay:
         self.tick = None
         brain = self.brain
         brain.step(t)
-        tele = brain.telemetry(t)
+        phase, ground, intruder, gaps, radius = sample_defender(brain)
         row = len(self.steps)
         self.steps.append(to_nanoseconds(t))
-        self.phases.append(PHASE_CODE[tele.phase])
-        for target, rows in ((tele.target_ground, self.ground), (tele.intruder, self.intruder)):
-            if target is not None:
-                x, y, z = target.position.tolist()
-                rows.append((row, x, y, z, target.heading, target.yaw_rate, target.speed))
-        if tele.gaps is not None:
-            self.gaps.append((row, *tele.gaps))
-        self.radius.append(tele.radius)
+        self.phases.append(phase)
+        for estimate, rows in ((ground, self.ground), (intruder, self.intruder)):
+            if estimate is not None:
+                rows.append((row, *estimate))
+        if gaps is not None:
+            self.gaps.append((row, *gaps))
+        self.radius.append(radius)
         k = self.grid_index.get(self.steps[-1])
-        if self.updated and tele.phase is Phase.PHASE1 and k is not None:
+        if self.updated and brain.phase is Phase.PHASE1 and k is not None:
             log = self.log
             self.consistency.append(consistency_sample(
                 t, self.index, brain, log.odom_from_world[k, self.index], log.ground_position[k],

@@ -4,7 +4,9 @@ The node only converts messages and calls the brain. It subscribes to nothing bu
 namespace's ``odom`` and ``sensing/*`` (and ``/clock`` through ``use_sim_time``), and publishes
 ``cmd/*``, ``estimate/*`` and ``mission/*`` (topic table: :mod:`target_protection.io.topics`).
 
-Timing: every odometry message is one control tick at its stamp. Before stepping, the node hands
+Timing: every accepted odometry message is one control tick at its stamp (a refused one — out of
+order, a time jump, not finite: counted by the brain — steps nothing and republishes the last
+set-point at its stamp, since a lock-stepped emulator waits for one per sample). Before stepping, the node hands
 the brain every complete buffered scan: the three sensing topics of a scan share its capture stamp
 and may arrive in any order; the emulator publishes ``sensing/friendlies`` last (and for every
 scan), so a scan is complete when its friendlies message is in, or at the latest when newer
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import rclpy
@@ -33,7 +36,7 @@ from rclpy.parameter import Parameter
 
 from target_protection.core.brain import RUNTIME_SECTIONS, DefenderBrain
 from target_protection.core.params import DefenderParams
-from target_protection.core.types import Phase
+from target_protection.core.types import Command, Phase
 from target_protection.core.validation import ParameterError, dotted_to_nested, flatten_dataclass, from_mapping
 from target_protection.io import messages as msgconv
 from target_protection.io import topics
@@ -65,6 +68,7 @@ class DefenderNode(Node):  # type: ignore[misc]
         self._pending: dict[int, dict[str, Any]] = {}  # scan stamp (ns) → its sensing messages
         self._published_phase: Phase | None = None
         self._published_transitions = 0
+        self._last_command: Command | None = None  # republished at refused odometry (lock-step)
         types = RclpyTypes()
         self._pub = {t.name: self.create_publisher(types.get(t.type_name), t.name, topics.rclpy_qos(t.qos))
                      for t in topics.DEFENDER_TOPICS if t.direction is topics.Direction.OUT}
@@ -104,8 +108,14 @@ class DefenderNode(Node):  # type: ignore[misc]
 
     def _on_odometry(self, message: Any) -> None:
         odometry = msgconv.to_odometry(message)
+        if not self.brain.on_odometry(odometry):
+            # Refused (counted by the brain): its stamp is no tick to step the brain at, nor evidence
+            # that a buffered scan is complete. A lock-stepped world still waits for one set-point per
+            # odometry sample: the last one again, at this stamp.
+            if self._last_command is not None:
+                self._publish_command(replace(self._last_command, stamp=odometry.stamp))
+            return
         now = msgconv.to_nanoseconds(odometry.stamp)
-        self.brain.on_odometry(odometry)
         # A scan is complete once its friendlies message (published last, every scan) is in, or once
         # newer odometry shows that nothing more of it can be on the way.
         ready = [s for s, parts in self._pending.items() if s < now or (s == now and "sensing/friendlies" in parts)]
@@ -115,12 +125,16 @@ class DefenderNode(Node):  # type: ignore[misc]
                                                parts.get("sensing/intruder"), parts.get("sensing/friendlies")))
         command = self.brain.step(odometry.stamp)
         if command is not None:
-            position, velocity = self._messages.command(command, self._frames[topics.CMD_POSITION][0])
-            self._pub["cmd/position"].publish(position)
-            self._pub["cmd/velocity"].publish(velocity)
+            self._last_command = command
+            self._publish_command(command)
         self._publish_telemetry(odometry.stamp)
 
     # ---------------------------------------------------------------- outputs
+    def _publish_command(self, command: Command) -> None:
+        position, velocity = self._messages.command(command, self._frames[topics.CMD_POSITION][0])
+        self._pub["cmd/position"].publish(position)
+        self._pub["cmd/velocity"].publish(velocity)
+
     def _publish_telemetry(self, t: float) -> None:
         telemetry = self.brain.telemetry(t)
         for topic, estimate in ((topics.ESTIMATE_TARGET_GROUND, telemetry.target_ground),

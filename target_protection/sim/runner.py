@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from target_protection.analysis.consistency import consistency_sample
-from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, truncate
+from target_protection.analysis.runlog import ABSENT, RunLog, allocate, sample_defender, truncate
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.types import Command, Phase
 from target_protection.sim.scenario import Scenario
@@ -84,7 +84,7 @@ def run(
         for transition in brain.mission.transitions
     ]
     log.consistency = np.array(consistency, dtype=float).reshape(-1, 4)
-    log.counters = {name: {**brain.counters.counts, **brain.ground.counters.counts} for name, brain in brains.items()}
+    log.counters = {name: brain.rejections() for name, brain in brains.items()}
     return RunResult(log, step_ns)
 
 
@@ -108,12 +108,10 @@ def _record(log: RunLog, k: int, truth: WorldTruth, brains: dict[str, DefenderBr
         if not present[i]:
             phase[i] = ABSENT
             continue
-        phase[i] = PHASE_CODE[brain.phase]
-        for target_filter, row in ((brain.ground, est_ground), (brain.intruder, est_intruder)):
-            if target_filter.initialized:
-                mean = target_filter.mean()
-                x, y, z = mean.position.tolist()
-                row[i] = (x, y, z, mean.heading, mean.yaw_rate, mean.speed)
-        if brain.gap_filter.initialized:
-            gaps[i] = brain.gap_filter.gaps
-        radius[i] = brain.radius
+        phase[i], ground_row, intruder_row, defender_gaps, radius[i] = sample_defender(brain)
+        if ground_row is not None:
+            est_ground[i] = ground_row
+        if intruder_row is not None:
+            est_intruder[i] = intruder_row
+        if defender_gaps is not None:
+            gaps[i] = defender_gaps
