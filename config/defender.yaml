@@ -34,7 +34,7 @@
       zupt_yaw_rate_std: 0.33
     phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.25, rate_time_constant: 0.5,
       offset_drift_std: 0.03, measurement_std: 0.02, min_radius: 0.05, gap_guard: 0.05,
-      radial_band: 0.0}
+      radial_band: 0.0, missing_scans: 8}
     encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, omega_min: 0.0,
       omega_max: 3.0, phase_servo_limit: 0.2, approach_limit: 0.0, separation: 0.0,
       height_over_ground: 0.5, height_over_intruder: 0.0}

@@ -409,11 +409,17 @@ def settled_filter(positions: np.ndarray) -> PhaseGapFilter:
     return f
 
 
-def test_neighbour_loss_and_gain_reinitialize_at_once() -> None:
+def test_neighbour_loss_reinitializes_after_missing_scans_and_gain_at_once() -> None:
     four, three = formation(4), formation(4)[[0, 2, 3]]
     f = settled_filter(four)
     assert f.gaps == pytest.approx((math.pi / 2, math.pi / 2), abs=1e-6)
-    # The leader is lost: three friendlies → two, gap ahead 90° → 180°.
+    # The leader is lost: three friendlies → two, measured gap ahead 90° → 180°. The follower still
+    # fits d_behind: for missing_scans − 1 scans only d_behind is updated, then the filter re-initializes.
+    for _ in range(PhaseFilterParams().missing_scans - 1):
+        assert f.update(measured(three))
+        assert f.counters["reinit_neighbour_change"] == 0 and f.n_neighbours == 3
+        assert f.gaps == pytest.approx((math.pi / 2, math.pi / 2), abs=1e-6)
+    assert f.counters["partial_update"] == PhaseFilterParams().missing_scans - 1
     assert f.update(measured(three))
     assert f.counters["reinit_neighbour_change"] == 1
     assert f.gaps == pytest.approx((math.pi, math.pi / 2), abs=1e-12) and f.n_neighbours == 2
@@ -426,16 +432,63 @@ def test_neighbour_loss_and_gain_reinitialize_at_once() -> None:
         f.update(measured(three))
     assert f.counters["reinit_neighbour_change"] == 2
     assert f.gaps == pytest.approx((math.pi, math.pi / 2), abs=1e-6)
-    # It comes back, into a settled filter: re-initialized at once.
+    # It comes back, into a settled filter: more friendlies re-initialize at once.
     assert f.update(measured(four))
     assert f.counters["reinit_neighbour_change"] == 3
     assert f.gaps == pytest.approx((math.pi / 2, math.pi / 2), abs=1e-12) and f.n_neighbours == 3
-    # Three Defenders → two: the one-neighbour structure.
+    # Three Defenders → two: after missing_scans scans, the one-neighbour structure.
     g = settled_filter(formation(3))
-    assert g.update(measured(formation(3)[:2]))
+    for _ in range(PhaseFilterParams().missing_scans):
+        assert g.update(measured(formation(3)[:2]))
     assert g.counters["reinit_neighbour_mode"] == 1 and g.n_neighbours == 1
     assert g.gaps == pytest.approx((TWO_PI / 3, TWO_PI * 2 / 3), abs=1e-9)
     assert g.covariance[1] == -g.covariance[0]
+    # And back: a second friendly seen re-initializes at once.
+    assert g.update(measured(formation(3))) and g.counters["reinit_neighbour_mode"] == 2
+    assert g.n_neighbours == 2
+
+
+def test_unseen_neighbours_do_not_reinitialize_until_they_persist() -> None:
+    """Dropout pattern: leader, follower or both unseen, never missing_scans scans in a row for one."""
+    three = formation(3)
+    f = settled_filter(three)
+    settled = f.gaps
+    leader_only, follower_only = three[:2], three[[0, 2]]
+    for _ in range(5):
+        for positions in (leader_only, follower_only, None, three):
+            if positions is None:
+                f.miss()
+            else:
+                assert f.update(measured(positions))
+            f.predict(0.1, 0.0, 0.0)
+    assert f.counters["reinit_neighbour_mode"] == 0 and f.counters["reset_unseen"] == 0
+    assert f.n_neighbours == 2 and f.gaps == pytest.approx(settled, abs=1e-6)
+    # Each unseen scan updated only the gap it measured: d_ahead from the leader alone.
+    assert f.counters["partial_update"] == 10 and f.counters["unseen"] == 5
+    # Nobody seen for missing_scans scans: alone on the circle.
+    for _ in range(PhaseFilterParams().missing_scans):
+        f.miss()
+    assert not f.initialized and f.counters["reset_unseen"] == 1
+
+
+def test_partial_update_is_the_scalar_kalman_update() -> None:
+    """One friendly seen by a two-neighbour filter: the matrix form with H = e_ahead or e_behind."""
+    for row, angle in ((0, 2.05), (1, TWO_PI - 2.0)):
+        f = exercised(PhaseFilterParams(), 2, seed=30 + row)
+        x = np.array(f.state())
+        P = f.state_covariance()
+        m = measurement(angle, n=1, var=0.005)
+        H = np.eye(5)[row:row + 1]
+        y = np.array([wrapped(m.z[row] - x[row])])
+        K = P @ H.T / (P[row, row] + 0.005)
+        assert f.update(m) and f.counters["partial_update"] == 1
+        assert np.array(f.state()) == pytest.approx(x + K @ y, abs=1e-12)
+        assert f.state_covariance() == pytest.approx((np.eye(5) - K @ H) @ P, abs=1e-15)
+    # A friendly fitting neither gap is skipped: the state is untouched.
+    f = exercised(PhaseFilterParams(), 2, seed=32)
+    before = f.state()
+    assert not f.update(measurement(math.pi, n=1)) and f.state() == before
+    assert f.counters["partial_ambiguous"] == 1
 
 
 def test_far_friendly_is_an_ordinary_update() -> None:
@@ -464,7 +517,8 @@ Series = np.ndarray
 
 
 def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
-             offsets: tuple[float, float, float] = (0.0, 0.01, -0.01), markov: bool = False) -> tuple[Series, ...]:
+             offsets: tuple[float, float, float] = (0.0, 0.01, -0.01), markov: bool = False,
+             dropout: float = 0.0) -> tuple[Series, ...]:
     """Three Defenders on r = 0.5 m around a target; Defender 0's filter, fed its own true rate.
 
     The ego, its leader and its follower turn at ω_d + offsets[0, 1, 2] (ω_d = 1 rad/s), the ego
@@ -475,8 +529,11 @@ def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
     each gap gets process_std² with correlation −½). Scans at 10 Hz (σ = 0.02 m per axis), predictions at
     100 Hz. Returns, at each scan after 2 s: filtered and raw d_ahead errors (rad), the raw variance
     R_aa from measure_gaps, the gap NEES, and the errors of the leader's and follower's rate states.
+    With ``dropout`` each friendly is unseen in a scan with that probability (a separate stream); the
+    raw error is then NaN in scans without the leader.
     """
     rng = np.random.default_rng(seed)
+    lost = np.random.default_rng(seed + 1000)
     nominal, dt = 1.0, 0.01
     phases = TWO_PI * np.arange(3) / 3 + rng.normal(0, 0.1, 3)
     target = np.array([0.4, -0.3, 0.0])
@@ -491,17 +548,21 @@ def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
         if step % 10 == 0:
             positions = on_circle(phases, 0.5, target)
             target_rel, friendlies_rel = scan(positions, target, 0)
-            m = measure_gaps(target_rel + rng.normal(0, SIGMA, 3),
-                             friendlies_rel + rng.normal(0, SIGMA, (2, 3)), SIGMA, MIN_R)
-            assert m is not None
-            f.update(m)
+            noisy = friendlies_rel + rng.normal(0, SIGMA, (2, 3))
+            seen = lost.random(2) >= dropout
+            m = measure_gaps(target_rel + rng.normal(0, SIGMA, 3), noisy[seen], SIGMA, MIN_R)
+            if m is None:
+                f.miss()
+            else:
+                f.update(m)
             true_gaps = reference_gaps(positions, target, 0)
             if step * dt >= 2.0:
                 error = np.array([wrapped(f.gaps[0] - true_gaps[0]), wrapped(f.gaps[1] - true_gaps[1])])
                 filtered.append(error[0])
-                raw.append(wrapped(m.z[0] - true_gaps[0]))
-                raw_var.append(m.covariance[0])
-                nees.append(float(error @ np.linalg.solve(as_matrix(f.covariance), error)))
+                raw.append(wrapped(m.z[0] - true_gaps[0]) if m is not None and seen[0] else math.nan)
+                raw_var.append(m.covariance[0] if m is not None else math.nan)
+                one = f.n_neighbours == 1  # singular P: d_behind = 2π − d_ahead
+                nees.append(math.nan if one else float(error @ np.linalg.solve(as_matrix(f.covariance), error)))
                 rate_errors.append(np.array(f.rates) - deviation[1:])  # β: neighbour rate − ω_d
         f.predict(dt, own_rate=nominal + deviation[0], nominal_rate=nominal)
         if markov:
@@ -530,6 +591,22 @@ def test_filtered_gaps_beat_raw_measurements() -> None:
     # a quiet scene is filtered less than it could be.
     assert rmse_filtered < 0.6 * rmse_raw
     assert rmse_filtered < 3.0
+
+
+def test_dropout_costs_little_accuracy() -> None:
+    """30 % of the friendlies unseen per scan (the `dropout` scenario), against the truth: missing_scans = 1
+    is the former behaviour (each scan missing a neighbour re-initialized into the one-neighbour
+    structure, making the far Defender the leader)."""
+    def rmse_deg(params: PhaseFilterParams, dropout: float) -> float:
+        errors = simulate(params, seed=12, duration=60.0, dropout=dropout)[0]
+        return math.degrees(float(np.sqrt(np.mean(errors**2))))
+
+    clean = rmse_deg(PhaseFilterParams(), 0.0)
+    dropped = rmse_deg(PhaseFilterParams(), 0.3)
+    immediate = rmse_deg(PhaseFilterParams(missing_scans=1), 0.3)
+    print(f"d_ahead RMSE: clean {clean:.2f} deg, 30 % dropout {dropped:.2f} deg (at once: {immediate:.2f} deg)")
+    assert immediate > 8.0 * clean  # the failure this guards against is real in this simulation
+    assert dropped < 0.3 * immediate and dropped < 4.0 * clean
 
 
 def test_constant_rate_offsets_leave_no_bias() -> None:

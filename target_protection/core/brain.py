@@ -173,7 +173,7 @@ class DefenderBrain:
         encircled = _ENCIRCLED.get(self.mission.phase)
         centre_rel = ground_rel if encircled == "ground" else intruder_rel if encircled == "intruder" else None
         if centre_rel is not None and len(friendlies_rel) == 0:
-            self.gap_filter.reset()  # alone on the circle: no gaps to hold on to
+            self.gap_filter.miss()  # unseen this scan, or alone on the circle once that persists
         elif centre_rel is not None:
             gap_params = self.params.phase_filter
             gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,

@@ -115,6 +115,9 @@ class PhaseFilterParams:
     min_radius: float = 0.05  # m: scans with a Defender closer than this to the target give no gap update
     gap_guard: float = 0.05  # rad: gaps are kept in [gap_guard, 2π − gap_guard]
     radial_band: float = 0.0  # m: if > 0, neighbours are the friendlies within this of the own radius (measure_gaps)
+    # Consecutive scans a neighbour must stay unseen (or none be seen) before the filter re-initializes
+    # (or resets): a dropped or out-of-view friendly is not a lost one.
+    missing_scans: int = 8
 
     def validate(self) -> None:
         require_positive("initial_std", self.initial_std)
@@ -126,6 +129,7 @@ class PhaseFilterParams:
         require_positive("min_radius", self.min_radius)
         require_range("gap_guard", self.gap_guard, 1e-6, 0.5)
         require_non_negative("radial_band", self.radial_band)
+        require_int_at_least("missing_scans", self.missing_scans, 1)
 
 
 @dataclass(frozen=True)

@@ -50,13 +50,25 @@ Decisions (beyond the paper):
 * **One neighbour** (one friendly seen, or n = 2): d_behind ≡ 2π − d_ahead and β_j ≡ β_k (the
   leader is the follower). The filter then runs on (d_ahead, β_k, c) alone (1-D updates with
   H = [1, 0, 0, 0, 0]) and keeps the other entries and the covariance exactly dependent.
-* **Neighbour-set changes.** A change between "one" and "two or more" neighbours re-initializes
-  (the state's structure changes). Otherwise each measurement is gated on its NIS (χ², 2 dof, or
-  1 dof with one neighbour). A gated measurement re-initializes at once when the number of
-  friendlies seen changed too (a Defender lost or added next to us), and after
-  ``reinit_after_rejections`` consecutive rejections otherwise (a swap, or a transient the
-  prediction cannot follow); a lone gated measurement is rejected as an outlier. A count change
-  within the gate (a far friendly appearing) is an ordinary update.
+* **Neighbour-set changes.** More friendlies than the filter's neighbours (one → two or more, or a
+  gated measurement with a larger count) re-initialize at once: sensing faults lose friendlies,
+  they do not make new ones. *Fewer* do not, by themselves: with 30 % dropout or a limited view
+  "one seen" or "none seen" mostly means "not seen this scan", and re-initializing then (the one-
+  neighbour structure makes the far Defender the leader, ≈ 240° at n = 3) cost 58° of Phase-1 RMSE.
+  Such a scan updates only the gap it measures, if the association is unambiguous: the single
+  friendly seen, or the leader or follower of a gated scan, fits exactly one of the predicted gaps
+  within its 1-dof gate (an update with H = e_ahead or e_behind); otherwise it is skipped and the
+  filter keeps predicting. Each gap counts the consecutive scans it went unmeasured (no friendly
+  seen: :meth:`PhaseGapFilter.miss`); when one reaches ``missing_scans`` the neighbour is taken as
+  lost: the filter re-initializes at that scan (or resets, if none is seen). With independent
+  dropout p the false alarm rate is p^missing_scans per gap and scan, the delay after a real loss
+  ``missing_scans`` scans. A scan with two or more friendlies of which neither fits is a
+  rejection instead (dropout explains it only if both neighbours went unseen at once): both
+  neighbours lost re-initialize after ``reinit_after_rejections`` scans. Otherwise each
+  measurement is gated on its NIS (χ², 2 dof, or 1 dof with one neighbour) and re-initializes
+  after ``reinit_after_rejections`` consecutive rejections (a swap, or a transient the prediction
+  cannot follow); a lone gated measurement is rejected as an outlier. A count change within the
+  gate (a far friendly appearing or unseen) is an ordinary update.
 * **Initialization** at the measurement, each gap with variance ``initial_std²`` (wider than the
   measurement's own: right after a start or a neighbour change the rates are unknown and the next
   scans must be able to move the gaps), β and c at (0, ``rate_std²``).
@@ -80,6 +92,9 @@ TWO_PI = 2.0 * math.pi
 # Friendlies up to this many are associated with a float loop; beyond, numpy's per-call overhead
 # is repaid (measured crossover on this machine: about 25, ~7 µs).
 _LOOP_MAX_FRIENDLIES = 24
+# Index of P[i][j] in the filter's upper-triangle list, and the (i, j) of each entry.
+_UPPER = [(i, j) for i in range(5) for j in range(i, 5)]
+_INDEX = [[_UPPER.index((min(i, j), max(i, j))) for j in range(5)] for i in range(5)]
 
 
 class GapMeasurement(NamedTuple):
@@ -241,6 +256,7 @@ class PhaseGapFilter:
         self._gate_1 = math.inf if gate_probability >= 1.0 else float(chi2.ppf(gate_probability, 1))
         self._gate_2 = math.inf if gate_probability >= 1.0 else float(chi2.ppf(gate_probability, 2))
         self._reinit_after = reinit_after_rejections
+        self._missing_scans = params.missing_scans
         # Mean transition of the last predict step (dt, e^{−dt/τ}, τ(1 − e^{−dt/τ})), reused while dt repeats.
         self._step = (math.nan, 1.0, 0.0)
         self.counters = Counters()
@@ -251,6 +267,7 @@ class PhaseGapFilter:
         self.initialized = False
         self.n_neighbours = 0
         self._rejections = 0
+        self._missing = [0, 0]  # consecutive scans without a measurement of d_ahead, d_behind
         self._set_prior(math.pi, math.pi, one=False)
 
     def _set_prior(self, d_ahead: float, d_behind: float, *, one: bool) -> None:
@@ -385,6 +402,66 @@ class PhaseGapFilter:
         self.n_neighbours = measurement.n_neighbours
         self._set_prior(*measurement.z, one=measurement.n_neighbours == 1)
         self._rejections = 0
+        self._missing = [0, 0]
+
+    def miss(self) -> None:
+        """A scan in which no friendly was seen: the filter keeps predicting, and resets once that (or
+        a gap unmeasured) has lasted ``missing_scans`` scans (alone on the circle)."""
+        if not self.initialized:
+            return
+        missing = self._missing
+        missing[0] += 1
+        missing[1] += 1
+        if max(missing) >= self._missing_scans:
+            self.counters.add("reset_unseen")
+            self.reset()
+        else:
+            self.counters.add("unseen")
+
+    def _partial_update(self, measurement: GapMeasurement) -> bool:
+        """A scan missing some of the filter's neighbours (P propagated): update the one gap whose
+        measurement fits it alone, if exactly one does; re-initialize once a gap has gone unmeasured
+        for ``missing_scans`` scans. True if the measurement was used."""
+        za, zb = measurement.z
+        raa, _, rbb = measurement.covariance
+        P = self._P
+        ya, yb = _wrap_pi(za - self._da), _wrap_pi(zb - self._db)
+        fits = (ya * ya <= self._gate_1 * (P[0] + raa), yb * yb <= self._gate_1 * (P[5] + rbb))
+        missing = self._missing
+        missing[0] += 1
+        missing[1] += 1
+        if fits[0] != fits[1]:
+            row = 0 if fits[0] else 1
+            missing[row] = 0
+            self._rejections = 0
+        elif not fits[0] and measurement.n_neighbours > 1:
+            # Both gaps off: dropout alone cannot do that unless both neighbours went unseen at once,
+            # so this counts as a rejection (both neighbours lost, or a swap).
+            self._rejections += 1
+        if max(missing) >= self._missing_scans or self._rejections >= self._reinit_after:
+            mode_changed = (measurement.n_neighbours == 1) != (self.n_neighbours == 1)
+            self._initialize(measurement, "reinit_neighbour_mode" if mode_changed else "reinit_neighbour_change")
+            return True
+        if fits[0] == fits[1]:
+            self.counters.add("partial_ambiguous")
+            return False
+        self.counters.add("partial_update")
+        self._update_one(row, ya if row == 0 else yb, raa if row == 0 else rbb)
+        return True
+
+    def _update_one(self, row: int, innovation: float, variance: float) -> None:
+        """Kalman update with the scalar measurement of state ``row`` (0: d_ahead, 1: d_behind), its
+        innovation (rad) and variance (rad²); P already propagated. Per scan only: plain loops."""
+        P = self._P
+        column = [P[_INDEX[row][j]] for j in range(5)]
+        s = column[row] + variance
+        gain = [value / s for value in column]
+        self._da = _wrap_2pi(self._da + gain[0] * innovation)
+        self._db = _wrap_2pi(self._db + gain[1] * innovation)
+        self._rk += gain[2] * innovation
+        self._rj += gain[3] * innovation
+        self._c += gain[4] * innovation
+        self._P = [P[k] - gain[i] * column[j] for k, (i, j) in enumerate(_UPPER)]
 
     def update(self, measurement: GapMeasurement) -> bool:
         """Correct with one scan's gaps; True if the measurement was used (update or re-init)."""
@@ -397,10 +474,12 @@ class PhaseGapFilter:
         if not self.initialized:
             self._initialize(measurement, "initialized")
             return True
-        if (n == 1) != (self.n_neighbours == 1):
+        if n > 1 and self.n_neighbours == 1:
             self._initialize(measurement, "reinit_neighbour_mode")
             return True
         self._propagate()
+        if n == 1 and self.n_neighbours > 1:
+            return self._partial_update(measurement)
         aa, ab, ak, aj, ac, bb, bk, bj, bc, kk, kj, kc, jj, jc, cc = self._P
         ya = _wrap_pi(za - self._da)
         if n == 1:
@@ -412,9 +491,11 @@ class PhaseGapFilter:
             det = saa * sbb - sab * sab
             gated = not det > 0.0 or sbb * ya * ya - 2.0 * sab * ya * yb + saa * yb * yb > self._gate_2 * det
         if gated:
-            if n != self.n_neighbours:
+            if n > self.n_neighbours:
                 self._initialize(measurement, "reinit_neighbour_change")
                 return True
+            if n < self.n_neighbours:
+                return self._partial_update(measurement)
             self._rejections += 1
             if self._rejections >= self._reinit_after:
                 self._initialize(measurement, "reinit_gated")
@@ -422,6 +503,7 @@ class PhaseGapFilter:
             self.counters.add("gated")
             return False
         self._rejections = 0
+        self._missing = [0, 0]
         self.n_neighbours = n
         if n == 1:
             ka, kk1, kc1 = aa / s, ak / s, ac / s  # K = P Hᵀ / s on (d_ahead, β_k, c)
