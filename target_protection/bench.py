@@ -3,13 +3,20 @@
 Micro-benchmarks time the filters on realistic inputs with :mod:`timeit` (best of 5 repeats, per
 call). ``defender_step_us`` is one Defender's whole 100 Hz tick (odometry, any scan, predict,
 decide, command) over every tick of a headless paper run, update ticks included; the real-time
-factor comes from a separate untimed run of the same scenario and seed.
+factor ``realtime_factor["3"]`` comes from a separate untimed run of the same scenario and seed.
+
+Scale: ``defender_step_us_at[n]`` is the same mean tick over the first :data:`SCALE_WINDOW_S` of the
+``swarm`` scenario sized for n (``swarm-N``: start-up, Phase 1, the attack's detection and the flight
+to Target 2), the same window for every n so that the costs compare; ``realtime_factor[n]`` (n = 10,
+30, 100) is that run's simulated over wall time, the whole simulator with n independent brains on this
+one machine (the per-tick clock reads cost < 1 % of it).
 """
 
 from __future__ import annotations
 
 import resource
 import timeit
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -61,7 +68,25 @@ def _filter_timings(params: DefenderParams) -> dict[str, float]:
     }
 
 
-def run_bench(seed: int = 0) -> dict[str, Any]:
+SCALE_SIZES = (3, 10, 30, 100)
+SCALE_WINDOW_S = 60.0  # s of each swarm run timed (the attack starts at 33 s)
+
+
+def _scale_timings(seed: int, sizes: Sequence[int]) -> tuple[dict[str, float], dict[str, float]]:
+    """(defender_step_us_at, realtime_factor) by swarm size, keys ``str(n)``."""
+    step_us: dict[str, float] = {}
+    realtime: dict[str, float] = {}
+    for n in sizes:
+        scenario = load_scenario("swarm", {"n_defenders": n, "duration_s": SCALE_WINDOW_S})
+        result = run(scenario, seed, time_steps=True)
+        step_us[str(n)] = float(np.mean(result.step_ns)) / 1e3
+        log = result.log
+        realtime[str(n)] = float((log.t[-1] + log.dt) / log.wall_time_s)
+    return step_us, realtime
+
+
+def run_bench(seed: int = 0, sizes: Sequence[int] = SCALE_SIZES) -> dict[str, Any]:
+    """The timings (µs, real-time factors, MB) as one JSON-ready mapping; ``sizes``: swarm sizes timed."""
     scenario = load_scenario("paper")
     report: dict[str, Any] = _filter_timings(scenario.defender)
     timed = run(scenario, seed, time_steps=True)
@@ -71,5 +96,8 @@ def run_bench(seed: int = 0) -> dict[str, Any]:
     report["defender_ticks"] = int(steps.size)
     untimed = run(scenario, seed).log
     report["realtime_factor"] = {"3": float((untimed.t[-1] + untimed.dt) / untimed.wall_time_s)}
+    step_at, realtime = _scale_timings(seed, sizes)
+    report["defender_step_us_at"] = step_at
+    report["realtime_factor"].update({n: factor for n, factor in realtime.items() if n != "3"})
     report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return report

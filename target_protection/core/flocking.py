@@ -198,11 +198,15 @@ class Flocking:
         self._stamp = -math.inf
         # Neighbours of the latest scan: horizontal relative positions at its stamp (k, 2), m; their
         # velocities in odom (k, 2), m/s; whether the velocity is known (k,). ``_rows`` mirrors them as floats
-        # for the scalar path (empty when there are more than SCALAR_MAX_NEIGHBOURS).
+        # (empty when there are more than SCALAR_MAX_NEIGHBOURS); ``_near`` holds those the α-terms can reach
+        # before the next scan (arrays and, when few, ``_near_rows`` floats for the scalar path).
         self._positions = np.zeros((0, 2))
         self._velocities = np.zeros((0, 2))
         self._known = np.zeros(0, dtype=bool)
         self._rows: list[tuple[float, float, float, float, bool]] = []
+        self._near: tuple[Vector, Vector, NDArray[np.bool_]] = (self._positions, self._velocities, self._known)
+        self._near_rows: list[tuple[float, float, float, float, bool]] = []
+        self._near_reach2 = (math.sqrt(self.lattice.range_squared) + 2.0 * params.max_speed * MAX_SCAN_GAP_S) ** 2
         self._push: tuple[float, float, float] | None = None  # (distance, push x, push y) of the latest scan
         self.reset()
 
@@ -213,13 +217,14 @@ class Flocking:
         """
         self._velocities = np.zeros_like(self._positions)
         self._known = np.zeros(self._positions.shape[0], dtype=bool)
-        self._rows = self._float_rows()
+        self._index_rows()
         # Own horizontal displacement (m) and time (s) accumulated by command() since the latest scan.
         self._shift_x = 0.0
         self._shift_y = 0.0
         self._elapsed = 0.0
         self._reference: tuple[float, float, float] | None = None
         self._rank_bearing: float | None = None  # rad in odom: the swarm's bearing from the goal, latched
+        self._rank: tuple[float, int, int] | None = None  # (scan stamp, own rank, Defenders seen + 1)
         self._rank_radius = math.nan  # m: the radius of the latest rim_goal
 
     @property
@@ -268,7 +273,7 @@ class Flocking:
         self._positions = measured
         self._velocities = velocities
         self._known = known
-        self._rows = self._float_rows()
+        self._index_rows()
         self._shift_x = self._shift_y = 0.0
         self._elapsed = 0.0
 
@@ -364,23 +369,26 @@ class Flocking:
         Defenders fan out over the whole circle without crossing paths. The local free-arc rule only
         moves the ends of a swarm that approaches from one side (each inner Defender sees its neighbours
         close on both sides), which spreads m Defenders in a time that grows like m²; this spreads all at
-        once. Every Defender sees the same points (within noise), so the ranks agree.
+        once. Every Defender sees the same points (within noise), so the ranks agree. The rank is taken once
+        per scan (bearings change little in 0.1 s), so a tick costs O(1) after the first.
         """
-        offsets = self._offset_array_now()
-        count = offsets.shape[0]
-        if count == 0:
-            return None
-        x = offsets[:, 0] + dx
-        y = offsets[:, 1] + dy
-        if self._rank_bearing is None:
-            # The centroid of the m Defenders relative to the centre (the own offset from it is (dx, dy)).
-            mx, my = dx + float(offsets[:, 0].sum()) / (count + 1), dy + float(offsets[:, 1].sum()) / (count + 1)
-            self._rank_bearing = math.atan2(my, mx) if mx * mx + my * my > 1e-12 else own_bearing
-        beta = self._rank_bearing
-        own = (own_bearing - beta + math.pi) % math.tau  # in [0, 2π), counted from β − π
-        others = (np.arctan2(y, x) - beta + math.pi) % math.tau
-        rank = int(np.count_nonzero(others < own))
-        width = math.tau / (count + 1)
+        if self._rank is None or self._rank[0] != self._stamp:
+            offsets = self._offset_array_now()
+            count = offsets.shape[0]
+            if count == 0:
+                return None
+            if self._rank_bearing is None:
+                # The centroid of the m Defenders relative to the centre (the own offset from it is (dx, dy)).
+                mx = dx + float(offsets[:, 0].sum()) / (count + 1)
+                my = dy + float(offsets[:, 1].sum()) / (count + 1)
+                self._rank_bearing = math.atan2(my, mx) if mx * mx + my * my > 1e-12 else own_bearing
+            own = (own_bearing - self._rank_bearing + math.pi) % math.tau  # in [0, 2π), counted from β − π
+            others = (np.arctan2(offsets[:, 1] + dy, offsets[:, 0] + dx) - self._rank_bearing + math.pi) % math.tau
+            self._rank = (self._stamp, int(np.count_nonzero(others < own)), count + 1)
+        assert self._rank_bearing is not None
+        _, rank, seen = self._rank
+        own = (own_bearing - self._rank_bearing + math.pi) % math.tau
+        width = math.tau / seen
         return ((rank + 0.5) * width - own + math.pi) % math.tau - math.pi, width
 
     def _offset_array_now(self) -> Vector:
@@ -407,7 +415,7 @@ class Flocking:
         """
         p = self.params
         vx, vy, vz = float(own_velocity[0]), float(own_velocity[1]), float(own_velocity[2])
-        scalar = bool(self._rows) or not self._positions.shape[0]
+        scalar = self._near[0].shape[0] <= SCALAR_MAX_NEIGHBOURS
         ax, ay = self._alpha_scalar(vx, vy) if scalar else self._alpha_vector(vx, vy)
         # γ-agent feedback, q_i − q_r = −goal_rel.
         ex, ey, ez = -float(goal_rel[0]), -float(goal_rel[1]), -float(goal_rel[2])
@@ -431,18 +439,23 @@ class Flocking:
             self._rank_bearing += p.rim_rank_turn_gain * speed / self._rank_radius * dt
         return FlockingCommand(np.array([cx, cy, cz]), np.array([ux, uy, uz]))
 
-    def _float_rows(self) -> list[tuple[float, float, float, float, bool]]:
-        if self._positions.shape[0] > SCALAR_MAX_NEIGHBOURS:
-            return []
-        return [(px, py, vx, vy, known) for (px, py, vx, vy), known in
-                zip(np.hstack((self._positions, self._velocities)).tolist(), self._known.tolist(), strict=True)]
+    def _index_rows(self) -> None:
+        """Float rows of the latest scan's neighbours, and the subset within the α-range plus the distance two
+        Defenders at full speed close in MAX_SCAN_GAP_S: only those can enter the range before the next scan
+        (scans further apart are not associated), so the per-tick α-terms need look at no other and cost
+        O(neighbours nearby), not O(n)."""
+        q = self._positions
+        self._rows = _float_rows(q, self._velocities, self._known) if q.shape[0] <= SCALAR_MAX_NEIGHBOURS else []
+        near = np.einsum("ij,ij->i", q, q) < self._near_reach2
+        self._near = (q[near], self._velocities[near], self._known[near])
+        self._near_rows = _float_rows(*self._near) if np.count_nonzero(near) <= SCALAR_MAX_NEIGHBOURS else []
 
     def _alpha_scalar(self, vx: float, vy: float) -> tuple[float, float]:
         """α-terms on plain floats (few neighbours), positions propagated to now; m/s²."""
         lat = self.lattice
         elapsed, sx, sy = self._elapsed, self._shift_x, self._shift_y
         gx = gy = cx = cy = 0.0
-        for px, py, nvx, nvy, known in self._rows:
+        for px, py, nvx, nvy, known in self._near_rows:
             if known:
                 qx, qy = px + nvx * elapsed - sx, py + nvy * elapsed - sy
             else:
@@ -464,13 +477,21 @@ class Flocking:
         return lat.c1 * gx + lat.c2 * cx, lat.c1 * gy + lat.c2 * cy
 
     def _alpha_vector(self, vx: float, vy: float) -> tuple[float, float]:
-        """α-terms vectorized over many neighbours; m/s²."""
-        known = self._known[:, None]
+        """α-terms vectorized over many neighbours nearby; m/s²."""
+        positions, velocities, known_rows = self._near
+        known = known_rows[:, None]
         shift = np.array([self._shift_x, self._shift_y])
-        rel = np.where(known, self._positions + self._velocities * self._elapsed - shift, self._positions)
-        rel_velocity = np.where(known, self._velocities - np.array([vx, vy]), 0.0)
+        rel = np.where(known, positions + velocities * self._elapsed - shift, positions)
+        rel_velocity = np.where(known, velocities - np.array([vx, vy]), 0.0)
         total = self.lattice.alpha_terms(rel, rel_velocity)
         return float(total[0]), float(total[1])
+
+
+def _float_rows(positions: Vector, velocities: Vector, known: NDArray[np.bool_]
+                ) -> list[tuple[float, float, float, float, bool]]:
+    """(px, py, vx, vy, known) per neighbour as plain floats (the scalar per-tick paths)."""
+    return [(px, py, vx, vy, flag) for (px, py, vx, vy), flag in
+            zip(np.hstack((positions, velocities)).tolist(), known.tolist(), strict=True)]
 
 
 def _leash(x: float, y: float, z: float, vx: float, vy: float, vz: float, limit: float) -> tuple[float, float, float]:

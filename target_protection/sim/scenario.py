@@ -8,6 +8,12 @@ looked up in the installed package data and, for a source checkout, in the repos
 
 Everything is validated on load; a bad value raises :class:`ParameterError` naming the dotted key
 (``sensors.noise_std``, ``defender.mission.r_safe``). Overrides use the same dotted keys.
+
+**Scaling to large swarms** (``scaling.enabled``; the ``swarm-N`` scenarios). A rule applied at load time,
+after inheritance and overrides, sizes the scenario for its ``n_defenders`` (so ``--param n_defenders=50``
+on a swarm scenario rescales it); see :func:`apply_scaling`. Without it (``paper`` and its variants) nothing
+is derived. Each Defender still gets only its own configured parameters: the rule is a deployment-time
+choice from the planned swarm size, not something a Defender learns from the others.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import math
 import os
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -29,6 +35,7 @@ from target_protection.core.validation import (
     deep_merge,
     dotted_to_nested,
     from_mapping,
+    require_bool,
     require_int_at_least,
     require_non_negative,
     require_positive,
@@ -84,6 +91,31 @@ class LossParams:
 
 
 @dataclass(frozen=True)
+class ScalingParams:
+    """The load-time rule that sizes a scenario for its swarm size n (:func:`apply_scaling`).
+
+    Off by default. Distances m, speeds m/s, ``kappa`` 1/s.
+    """
+
+    enabled: bool = False
+    spacing_m: float = 0.5  # d_min: neighbour distance at equal gaps on the r_min circle
+    kappa: float = 1.0  # 1/s: k_phi = kappa (2π/n)² (stable_kappa: 4.6 with the 0.08 s effective lag)
+    threat_speed_m_s: float = 0.3  # fastest attacker the zones are sized for (SPEC §7: U(0.15, 0.30))
+    transit_speed_m_s: float = 0.8  # Defenders' mean speed on the flight to Target 2 (vehicle limit 1 m/s)
+    margin: float = 0.25  # share added to the attacker's extra travel during the longer collapse
+
+    def validate(self) -> None:
+        require_bool("enabled", self.enabled)
+        require_positive("spacing_m", self.spacing_m)
+        require_positive("kappa", self.kappa)
+        require_positive("threat_speed_m_s", self.threat_speed_m_s)
+        if not self.transit_speed_m_s > self.threat_speed_m_s:
+            raise ParameterError("transit_speed_m_s", f"must be > threat_speed_m_s ({self.threat_speed_m_s}): "
+                                 f"the Defenders must outrun the attacker, got {self.transit_speed_m_s}")
+        require_non_negative("margin", self.margin)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One simulated experiment (SPEC §7, §9). Frames: ``world`` (REP-103, z up); SI units."""
 
@@ -97,6 +129,7 @@ class Scenario:
     sensors: SensorParams = field(default_factory=SensorParams)
     odometry: OdometryParams = field(default_factory=OdometryParams)
     loss: LossParams = field(default_factory=LossParams)
+    scaling: ScalingParams = field(default_factory=ScalingParams)
     defender: DefenderParams = field(default_factory=DefenderParams)
 
     @property
@@ -114,7 +147,8 @@ class Scenario:
             raise ParameterError("name", f"must be a non-empty string, got {self.name!r}")
         require_int_at_least("n_defenders", self.n_defenders, 2)
         require_positive("duration_s", self.duration_s)
-        for key in ("vehicle", "layout", "target_ground", "intruder", "sensors", "odometry", "loss", "defender"):
+        for key in ("vehicle", "layout", "target_ground", "intruder", "sensors", "odometry", "loss", "scaling",
+                    "defender"):
             try:
                 getattr(self, key).validate()
             except ParameterError as error:
@@ -125,7 +159,12 @@ class Scenario:
                                  f"must equal the simulator rate {1.0 / SIM_DT:g} Hz, got {rate!r}")
         if self.sensors.rate_hz * SIM_DT > 1.0:
             raise ParameterError("sensors.rate_hz", f"must be <= {1.0 / SIM_DT:g} Hz, got {self.sensors.rate_hz!r}")
-        if self.n_defenders > self.layout.capacity():
+        layout = self.layout
+        if self.scaling.enabled:  # the rule sizes the spawn disc for n (apply_scaling)
+            radius = ring_radius(self.n_defenders, self.scaling.spacing_m, self.defender.encirclement.r_min)
+            layout = replace(layout, min_separation_m=max(layout.min_separation_m, self.scaling.spacing_m))
+            layout = replace(layout, spawn_radius_m=spawn_radius(self.n_defenders, layout, radius))
+        if self.n_defenders > layout.capacity():
             gap = self.layout.min_separation_m
             raise ParameterError("layout.spawn_radius_m",
                                  f"too small to place {self.n_defenders} Defenders {gap} m apart")
@@ -150,6 +189,112 @@ class Scenario:
                 raise ParameterError("intruder.retreat_to_m",
                                      f"must be > r_detec + zone_hysteresis ({leave:g}) so the swarm returns, "
                                      f"got {intruder.retreat_to_m}")
+
+
+# ---------------------------------------------------------------------------------------------- scaling
+
+def ring_radius(n: int, spacing: float, floor: float) -> float:
+    """Smallest circle radius (m), at least ``floor``, on which n equally spaced Defenders are ``spacing``
+    (m) apart: max(floor, d_min / (2 sin(π/n))) (SPEC §5.1: 0.8 m at n = 10, 2.4 m at 30, 7.96 m at 100)."""
+    return max(floor, spacing / (2.0 * math.sin(math.pi / n)))
+
+
+def spawn_radius(n: int, layout: LayoutParams, radius: float) -> float:
+    """Spawn-disc radius (m) of the scaling rule: the configured one, widened to the encirclement radius
+    (so that the flight out to the circle stays shorter than r_min) and to what n Defenders need at the
+    layout's separation (:meth:`LayoutParams.capacity`)."""
+    gap = layout.min_separation_m
+    needed = 0.5 * gap * (math.sqrt((n + 1) / PACKING_FRACTION) - 1.0) * (1.0 + 1e-9)
+    return max(layout.spawn_radius_m, radius, needed)
+
+
+def apply_scaling(scenario: Scenario) -> Scenario:
+    """The scenario sized for its n Defenders by its ``scaling`` rule (unchanged if the rule is off).
+
+    Geometry. r_min grows to r = :func:`ring_radius` (n, spacing_m, r_min) so that neighbours at equal
+    gaps are ``spacing_m`` apart; Δ = r − r_min (configured) drives every other length, so the rule is
+    idempotent (a second application sees Δ = 0 and changes nothing but recomputing k_phi).
+
+    Phase law. k_phi = κ (2π/n)²: the linearized gap dynamics are k_phi/D² times the ring Laplacian
+    (eigenvalues in (0, 4]), so with D = 2π/n normalized out every swarm size has the same fastest
+    mode (rate 4κ) and the same margin to the sampled/lagged stability bound
+    (:func:`~target_protection.core.encirclement.stable_kappa`).
+
+    Angles that stand for lengths on the circle shrink by r_min/r so that they keep their length in
+    metres: the phase servo limit (0.1 m of lead at the paper's 0.2 rad × 0.5 m), ω_max and ω_min
+    (tangential speed), and the phase-gap filter's angle-valued noise (initial, process, rate and
+    offset-drift σ: the residual speed errors they model are speeds, not angular rates) and its gap guard.
+
+    Arrival (TRANSITION → PHASE2) within r + a of the attacker, a = max((f − 1) r_min, flocking spacing)
+    (f = flocking.arrival_factor as configured): a newcomer must be able to arrive while the α-repulsion
+    of those already on the circle holds it about a lattice spacing outside (at n = 10 the paper's 1.5 r
+    is 0.4 m outside the circle: half the swarm never arrived).
+
+    Zones (additive margins over the configured ones, from the time budget, with v_a = threat speed,
+    v_d = transit speed, s = neutralization.shrink_rate):
+
+    * red zone r_safe += Δ_s = (1 + margin) (v_a/s) Δ: the collapse from r to the capture radius takes
+      Δ/s longer, during which the attacker must not cover the zone;
+    * yellow zone r_detec += max(Δ_s, G, C), G (1/v_a − 1/v_d) = Δ_s/v_a − (a − (f − 1) r_min)/v_d: the
+      attacker's extra time from r_detec to r_safe covers the farthest Defender's extra flight (from
+      r_detec + r to the arrival radius), so the configured slack between them is kept (or grows: the
+      zones' gap never shrinks); C makes r_detec ≥ r + (r + a) + 2 × flocking spacing, so that the near
+      side of the Phase-1 ring starts outside the arrival radius (else it enters Phase 2 at once, packed
+      on the side it comes from);
+    * the attacker's start distance and its feint distances (retreat_trigger_m, retreat_to_m) grow as
+      r_detec.
+
+    Layout: the Defenders start at least ``spacing_m`` apart (a pair spawned 0.35 m apart met during the
+    take-off spreading at n = 10, seed 1011), in a disc widened to :func:`spawn_radius`. The timeout is
+    not changed (180 s also covers the slowest attack at n = 100: 33 s + (start − r_safe)/0.15 m/s + the
+    collapse ≈ 140 s). Raises :class:`ParameterError` if the scaled scenario is invalid.
+    """
+    rule = scenario.scaling
+    if not rule.enabled:
+        return scenario
+    n = scenario.n_defenders
+    defender = scenario.defender
+    enc = defender.encirclement
+    radius = ring_radius(n, rule.spacing_m, enc.r_min)
+    growth = radius - enc.r_min
+    ratio = enc.r_min / radius
+    spacing = 2.0 * math.pi / n
+    gaps = defender.phase_filter
+    mission = defender.mission
+    flocking = defender.flocking
+    threat, transit = rule.threat_speed_m_s, rule.transit_speed_m_s
+    grow_safe = (1.0 + rule.margin) * threat / defender.neutralization.shrink_rate * growth
+    # Arrival (TRANSITION → PHASE2) within r + a of the attacker, a at least one lattice spacing: closer in,
+    # the α-repulsion of the Defenders already on the circle would hold a newcomer outside for good.
+    reach = (flocking.arrival_factor - 1.0) * enc.r_min
+    margin = max(reach, flocking.spacing)
+    flight = (grow_safe / threat - (margin - reach) / transit) / (1.0 / threat - 1.0 / transit)
+    # The near side of the Phase-1 ring must start two lattice spacings outside the arrival radius around an
+    # attacker at r_detec, or it would enter Phase 2 at once, on the side it comes from.
+    clear = radius + radius + margin + 2.0 * flocking.spacing - mission.r_detec
+    grow_detec = max(grow_safe, flight, clear)
+    intruder = scenario.intruder
+    layout = replace(scenario.layout, min_separation_m=max(scenario.layout.min_separation_m, rule.spacing_m))
+    scaled = replace(
+        scenario,
+        layout=replace(layout, spawn_radius_m=spawn_radius(n, layout, radius)),
+        intruder=replace(intruder, start_distance_m=intruder.start_distance_m + grow_detec,
+                         retreat_trigger_m=intruder.retreat_trigger_m + grow_detec,
+                         retreat_to_m=intruder.retreat_to_m + grow_detec),
+        defender=replace(
+            defender,
+            encirclement=replace(enc, r_min=radius, k_phi=rule.kappa * spacing * spacing,
+                                 phase_servo_limit=enc.phase_servo_limit * ratio,
+                                 omega_min=enc.omega_min * ratio, omega_max=enc.omega_max * ratio),
+            phase_filter=replace(gaps, initial_std=gaps.initial_std * ratio, process_std=gaps.process_std * ratio,
+                                 rate_std=gaps.rate_std * ratio, offset_drift_std=gaps.offset_drift_std * ratio,
+                                 gap_guard=gaps.gap_guard * ratio),
+            flocking=replace(flocking, arrival_factor=1.0 + margin / radius),
+            mission=replace(mission, r_safe=mission.r_safe + grow_safe, r_detec=mission.r_detec + grow_detec),
+        ),
+    )
+    scaled.validate()
+    return scaled
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -242,4 +387,4 @@ def load_scenario(name_or_path: str, overrides: Mapping[str, object] | None = No
     data.setdefault("name", path.stem)
     if overrides:
         data = deep_merge(data, dotted_to_nested(overrides))
-    return from_mapping(Scenario, data)
+    return apply_scaling(from_mapping(Scenario, data))

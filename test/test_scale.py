@@ -1,0 +1,326 @@
+"""Scale (swarm-N): the load-time scaling rule against its geometry and time budget, the stability bound
+of the normalized phase law against a brute-force delay recursion, the large-swarm pieces of the core
+(rank spreading, sweep association, radial band, separation, radial approach) against references, and
+short headless runs at n = 10, 30 and 100 that spread without a collision."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from target_protection.analysis.metrics import count_collisions, formation_error_series, phase1_spacing_time
+from target_protection.core import flocking as flocking_module
+from target_protection.core.encirclement import encircle, stable_k_phi_bound, stable_kappa
+from target_protection.core.flocking import Flocking, _greedy_pairs
+from target_protection.core.params import EncirclementParams, FlockingParams
+from target_protection.core.phase_gaps import measure_gaps
+from target_protection.core.types import Phase
+from target_protection.core.validation import ParameterError
+from target_protection.sim.runner import run
+from target_protection.sim.scenario import ScalingParams, apply_scaling, load_scenario, ring_radius, spawn_radius
+from target_protection.sim.world import World
+
+TWO_PI = 2.0 * math.pi
+
+
+# ---------------------------------------------------------------- the scaling rule
+@pytest.mark.parametrize(("n", "expected"), [(10, 0.809), (30, 2.392), (100, 7.959)])
+def test_ring_radius_puts_equally_spaced_neighbours_d_min_apart(n: int, expected: float) -> None:
+    r = ring_radius(n, 0.5, 0.5)
+    assert r == pytest.approx(expected, abs=1e-3)  # SPEC §5.1: 0.8 m, 2.4 m, 7.96 m
+    phases = TWO_PI * np.arange(n) / n
+    points = r * np.c_[np.cos(phases), np.sin(phases)]
+    chords = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.diag(np.full(n, np.inf))
+    assert chords.min() == pytest.approx(0.5, rel=1e-12)
+    assert ring_radius(3, 0.5, 0.5) == 0.5  # 3 Defenders on the paper's circle are already 0.87 m apart
+
+
+def test_paper_is_not_scaled_and_swarm_n_derives_everything_from_n() -> None:
+    paper = load_scenario("paper")
+    assert not paper.scaling.enabled and apply_scaling(paper) is paper
+    for n in (10, 30, 100):
+        s = load_scenario(f"swarm-{n}")
+        enc, gaps, mission = s.defender.encirclement, s.defender.phase_filter, s.defender.mission
+        r = ring_radius(n, s.scaling.spacing_m, paper.defender.encirclement.r_min)
+        assert s.n_defenders == n and enc.r_min == pytest.approx(r)
+        assert enc.k_phi == pytest.approx(s.scaling.kappa * (TWO_PI / n) ** 2)
+        # Angles that stand for lengths keep their length in metres on the bigger circle.
+        base_enc, base_gaps = paper.defender.encirclement, paper.defender.phase_filter
+        assert enc.phase_servo_limit * r == pytest.approx(base_enc.phase_servo_limit * base_enc.r_min)
+        assert enc.omega_max * r == pytest.approx(base_enc.omega_max * base_enc.r_min)
+        for key in ("initial_std", "process_std", "rate_std", "offset_drift_std", "gap_guard"):
+            assert getattr(gaps, key) * r == pytest.approx(getattr(base_gaps, key) * base_enc.r_min), key
+        assert gaps.measurement_std == base_gaps.measurement_std and gaps.min_radius == base_gaps.min_radius
+        assert mission.r_safe < mission.r_detec < s.intruder.start_distance_m
+        # The attacker's start keeps its distance to the yellow zone; the spawn disc reaches the circle.
+        assert s.intruder.start_distance_m - mission.r_detec == pytest.approx(
+            paper.intruder.start_distance_m - paper.defender.mission.r_detec)
+        assert s.layout.spawn_radius_m >= min(r, paper.layout.spawn_radius_m)
+        assert s.layout.capacity() >= n
+        assert apply_scaling(s) == s  # idempotent: the rule derives from the configured values
+
+
+def slack(rule: ScalingParams, r_detec: float, r_safe: float, r: float, arrival: float) -> float:
+    """s: the attacker's time from r_detec to r_safe minus the farthest Defender's flight (from r_detec + r
+    to the arrival radius)."""
+    return (r_detec - r_safe) / rule.threat_speed_m_s - (r_detec + r - arrival) / rule.transit_speed_m_s
+
+
+def test_red_zone_covers_the_longer_collapse_and_yellow_zone_the_longer_flight() -> None:
+    """Kinematics: during the extra collapse time Δr/s the attacker (threat speed) closes at most
+    v_a Δr/s, which the red-zone growth covers with the margin; the yellow-zone growth keeps at least the
+    paper's slack between the attacker's time from r_detec to r_safe and the farthest Defender's flight."""
+    paper = load_scenario("paper")
+    for n in (10, 30, 100):
+        s = load_scenario(f"swarm-{n}")
+        rule, d = s.scaling, s.defender
+        growth = d.encirclement.r_min - paper.defender.encirclement.r_min
+        collapse_extra = growth / d.neutralization.shrink_rate
+        grow_safe = d.mission.r_safe - paper.defender.mission.r_safe
+        assert grow_safe == pytest.approx((1.0 + rule.margin) * rule.threat_speed_m_s * collapse_extra)
+        assert grow_safe > rule.threat_speed_m_s * collapse_extra
+
+        p_enc, p_mission = paper.defender.encirclement, paper.defender.mission
+        base = slack(rule, p_mission.r_detec, p_mission.r_safe, p_enc.r_min,
+                     paper.defender.flocking.arrival_factor * p_enc.r_min)
+        scaled = slack(rule, d.mission.r_detec, d.mission.r_safe, d.encirclement.r_min,
+                       d.flocking.arrival_factor * d.encirclement.r_min)
+        # Equal where the flight sets the growth, more where the red zone's own growth or the ring's
+        # clearance does (r_detec − r_safe never shrinks below the paper's 2.5 m).
+        assert scaled >= base - 1e-9
+        assert d.mission.r_detec - d.mission.r_safe >= p_mission.r_detec - p_mission.r_safe - 1e-9
+        arrival = d.flocking.arrival_factor * d.encirclement.r_min
+        near_side = d.mission.r_detec - d.encirclement.r_min  # the Phase-1 ring's nearest point to the attacker
+        assert near_side >= arrival + 2.0 * d.flocking.spacing - 1e-9
+        # Arrival at least one lattice spacing outside the circle (else those on it hold newcomers off).
+        assert (d.flocking.arrival_factor - 1.0) * d.encirclement.r_min >= d.flocking.spacing - 1e-12
+
+
+def test_any_n_by_parameter_rescales_and_bad_rules_are_refused() -> None:
+    fifty = load_scenario("swarm-10", {"n_defenders": 50})
+    assert fifty.n_defenders == 50
+    assert fifty.defender.encirclement.r_min == pytest.approx(ring_radius(50, 0.5, 0.5))
+    assert fifty == replace(load_scenario("swarm-100", {"n_defenders": 50}), name="swarm-10")  # one rule
+    wide = load_scenario("swarm-30", {"scaling.spacing_m": 0.75})
+    assert wide.defender.encirclement.r_min == pytest.approx(0.75 / (2.0 * math.sin(math.pi / 30)))
+    with pytest.raises(ParameterError) as info:
+        load_scenario("swarm-30", {"scaling.transit_speed_m_s": 0.2})
+    assert info.value.key == "scaling.transit_speed_m_s"
+    with pytest.raises(ParameterError) as info:
+        load_scenario("swarm-30", {"scaling.kappa": 0.0})
+    assert info.value.key == "scaling.kappa"
+    assert ScalingParams().enabled is False
+
+
+def test_spawn_disc_holds_a_hundred_defenders_apart() -> None:
+    s = load_scenario("swarm-100")
+    radius = spawn_radius(100, replace(s.layout, spawn_radius_m=1.5), 0.5)
+    assert replace(s.layout, spawn_radius_m=radius).capacity() >= 100 > replace(
+        s.layout, spawn_radius_m=0.9 * radius).capacity()
+    world = World(s, 7)
+    start = world.truth.defender_positions[:, :2]
+    distance = np.linalg.norm(start[:, None] - start[None], axis=-1) + np.diag(np.full(100, np.inf))
+    assert distance.min() >= s.layout.min_separation_m
+    assert np.linalg.norm(start, axis=1).max() <= s.layout.spawn_radius_m
+
+
+# ---------------------------------------------------------------- stability of the normalized phase law
+def delayed_ring_mode(gain: float, lag_ticks: int) -> float:
+    """|x| after many steps of x_{k+1} = x_k − gain x_{k−L}, from x = 1 (the fastest ring mode)."""
+    history = [1.0] * (lag_ticks + 1)
+    for _ in range(4000 + 1000 * lag_ticks):  # near the bound the mode changes by ~3 % per period 4L + 2
+        history.append(history[-1] - gain * history[-1 - lag_ticks])
+    return abs(history[-1])
+
+
+@pytest.mark.parametrize("lag_ticks", [0, 3, 8, 20])
+def test_stable_kappa_is_the_delay_recursion_s_boundary(lag_ticks: int) -> None:
+    period = 0.01
+    bound = stable_kappa(period, lag_ticks * period)
+    # The fastest mode of the gap ring: λ = 4 times κ T_u.
+    assert delayed_ring_mode(4.0 * 0.97 * bound * period, lag_ticks) < 1e-3
+    assert delayed_ring_mode(4.0 * 1.03 * bound * period, lag_ticks) > 1e3
+
+
+def test_stable_kappa_without_lag_is_the_normalized_k_phi_bound() -> None:
+    for n in (3, 10, 100):
+        assert stable_kappa(0.1) * (TWO_PI / n) ** 2 == pytest.approx(stable_k_phi_bound(n, 0.1))
+    # Long lags: the continuous-time bound of ẋ = −4κ x(t − τ), τ = the lag plus half an update period.
+    assert stable_kappa(0.01, 1.0) == pytest.approx(math.pi / (8.0 * 1.005), rel=1e-4)
+    with pytest.raises(ValueError):
+        stable_kappa(0.0)
+    with pytest.raises(ValueError):
+        stable_kappa(0.01, -0.1)
+
+
+# ---------------------------------------------------------------- large-swarm pieces of the core
+def brute_greedy(measured: np.ndarray, predicted: np.ndarray, gate: float) -> set[tuple[int, int]]:
+    candidates = sorted((float(np.linalg.norm(measured[a] - predicted[b])), a, b)
+                        for a in range(len(measured)) for b in range(len(predicted)))
+    used_a: set[int] = set()
+    used_b: set[int] = set()
+    pairs = set()
+    for distance, a, b in candidates:
+        if distance <= gate and a not in used_a and b not in used_b:
+            used_a.add(a)
+            used_b.add(b)
+            pairs.add((a, b))
+    return pairs
+
+
+@pytest.mark.parametrize("k", [3, 15, 60])
+def test_sweep_association_is_the_greedy_matrix_association(k: int) -> None:
+    rng = np.random.default_rng(k)
+    for _ in range(20):
+        predicted = rng.uniform(-3.0, 3.0, (k, 2))
+        measured = predicted[rng.permutation(k)][: k - 1] + rng.normal(0.0, 0.12, (k - 1, 2))
+        measured = np.vstack([measured, predicted[:2] + 0.05])  # conflicts: two points near one old point
+        new, old = _greedy_pairs(measured, predicted, 0.2)
+        assert set(zip(new.tolist(), old.tolist(), strict=True)) == brute_greedy(measured, predicted, 0.2)
+
+
+def test_rank_goals_spread_a_one_sided_swarm_evenly_in_order() -> None:
+    """m Defenders in a 60° sector seen from the goal: each one's slot is its rank's even share of the
+    circle, counted from the far side of the swarm's centroid, so the slots are ordered like the bearings
+    and 2π/m apart."""
+    rng = np.random.default_rng(3)
+    m = 12
+    centre = np.array([1.0, -2.0])
+    bearings = np.sort(rng.uniform(-0.5, 0.5, m)) + 2.0
+    points = centre + rng.uniform(4.0, 6.0, (m, 1)) * np.c_[np.cos(bearings), np.sin(bearings)]
+    params = replace(FlockingParams(), rim_rank=True, rim_max_turn=math.pi)
+    centroid = points.mean(axis=0) - centre
+    beta = math.atan2(centroid[1], centroid[0])
+    slots = []
+    for i in range(m):
+        agent = Flocking(params)
+        agent.observe(0.0, np.c_[np.delete(points, i, axis=0) - points[i], np.zeros(m - 1)])
+        dx, dy = points[i] - centre
+        turn, width = agent._rank_turn(float(dx), float(dy), math.atan2(dy, dx))
+        assert width == pytest.approx(TWO_PI / m)
+        assert agent._rank_bearing == pytest.approx(beta)
+        slots.append(bearings[i] + turn)
+    expected = beta - math.pi + (np.arange(m) + 0.5) * TWO_PI / m
+    np.testing.assert_allclose(np.unwrap(slots), expected + TWO_PI * np.round((slots[0] - expected[0]) / TWO_PI),
+                               atol=1e-9)
+
+
+def test_rank_goal_holds_off_the_arrival_radius_until_the_slot_and_turns_with_the_goal() -> None:
+    params = replace(FlockingParams(), rim_rank=True)
+    radius = 2.0
+    agent = Flocking(params)
+    # The clockwise end of nine Defenders in a 16° sector: its slot is 160° round, far beyond one slot.
+    own, centre = np.array([5.0, 0.0]), np.zeros(2)
+    others = 5.0 * np.c_[np.cos(a := np.radians(np.arange(1, 9) * 2.0)), np.sin(a)]
+    agent.observe(0.0, np.c_[others - own, np.zeros(8)])
+    gx, gy = agent.rim_goal(own, centre, radius)
+    hold = (params.arrival_factor * radius + params.spacing) / math.cos(0.5 * params.rim_max_turn)
+    assert math.hypot(gx, gy) == pytest.approx(hold)
+    # The chord to that goal stays outside the arrival radius.
+    t = np.linspace(0.0, 1.0, 201)[:, None]
+    chord = own + t * (np.array([gx, gy]) - own)
+    assert np.linalg.norm(chord, axis=1).min() > params.arrival_factor * radius
+    # The slot frame turns at rim_rank_turn_gain·‖v_goal‖/r per command.
+    before = agent._rank_bearing
+    assert before is not None
+    agent.command(0.01, np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([0.3, 0.4, 0.0]))
+    assert agent._rank_bearing - before == pytest.approx(params.rim_rank_turn_gain * 0.5 / radius * 0.01)
+
+
+def test_radial_band_ignores_friendlies_off_the_own_circle() -> None:
+    rng = np.random.default_rng(8)
+    target = np.array([2.0, 0.5, -0.5])  # relative to the ego: the ego is 2.06 m from the target
+    on = target + 2.06 * np.c_[np.cos(a := rng.uniform(0, TWO_PI, 6)), np.sin(a), np.zeros(6)]
+    off = target + 3.5 * np.c_[np.cos(b := rng.uniform(0, TWO_PI, 4)), np.sin(b), np.zeros(4)]
+    banded = measure_gaps(target, np.vstack([on, off]), 0.02, 0.05, radial_band=0.5)
+    assert banded == measure_gaps(target, on, 0.02, 0.05)
+    assert measure_gaps(target, np.vstack([on, off]), 0.02, 0.05) != banded
+    assert measure_gaps(target, off, 0.02, 0.05, radial_band=0.5) is None
+    assert measure_gaps(target, np.vstack([on, [np.nan] * 3]), 0.02, 0.05, radial_band=0.5) is None
+
+
+def test_separation_pushes_by_the_shortfall_and_only_outside_a_collapse() -> None:
+    agent = Flocking(FlockingParams())
+    agent.observe(0.0, np.array([[0.3, 0.0, 0.1], [0.0, -0.6, 0.0], [-2.0, 0.0, 0.0]]))
+    assert agent.separation(0.7) == pytest.approx((-0.4, 0.1))  # 0.4 m away from the first, 0.1 from the second
+    assert agent.separation(0.0) == (0.0, 0.0)
+    params = replace(EncirclementParams(), separation=0.7)
+    own, target = np.array([0.5, 0.0, 0.7]), np.array([0.0, 0.0, 0.2])
+    plain = encircle(own, target, np.zeros(2), None, params, 0.01, 0.5)
+    pushed = encircle(own, target, np.zeros(2), None, params, 0.01, 0.5, push=(-0.4, 0.1))
+    np.testing.assert_allclose(pushed.position - plain.position, [-0.4, 0.1, 0.0], atol=1e-15)
+    collapse = encircle(own, target, np.zeros(2), None, params, 0.01, 0.0, radius=0.3, push=(-0.4, 0.1))
+    np.testing.assert_array_equal(collapse.position, encircle(own, target, np.zeros(2), None, params, 0.01, 0.0,
+                                                              radius=0.3).position)
+
+
+def test_approach_limit_bounds_the_waypoint_radius_and_keeps_the_angular_rate() -> None:
+    params = replace(EncirclementParams(), r_min=8.0, approach_limit=0.2, k_r=0.0)
+    target = np.zeros(3)
+    for rho in (2.0, 7.9, 8.1, 12.0):
+        own = np.array([rho * math.cos(0.3), rho * math.sin(0.3), 0.7])
+        cmd = encircle(own, target, np.zeros(2), (0.05, 0.07), params, 0.01, 0.7)
+        placed = math.hypot(cmd.position[0], cmd.position[1])
+        assert placed == pytest.approx(min(max(8.0, rho - 0.2), rho + 0.2))
+        assert cmd.radius == 8.0
+        assert math.hypot(cmd.velocity[0], cmd.velocity[1]) == pytest.approx(abs(cmd.omega) * placed)
+    unlimited = replace(params, approach_limit=0.0)
+    own = np.array([2.0, 0.0, 0.7])
+    assert math.hypot(*encircle(own, target, np.zeros(2), None, unlimited, 0.01, 0.7).position[:2]) == 8.0
+
+
+# ---------------------------------------------------------------- short headless runs
+@pytest.mark.parametrize(("n", "seconds"), [(10, 20.0), (30, 20.0), (100, 12.0)])
+def test_a_swarm_spreads_stably_without_collisions(n: int, seconds: float) -> None:
+    scenario = load_scenario(f"swarm-{n}", {"intruder.enabled": False, "duration_s": seconds})
+    log = run(scenario, 1000 + n).log
+    assert count_collisions(log) == 0
+    spacing = phase1_spacing_time(log)
+    assert spacing is not None and spacing < seconds - 2.0
+    error = formation_error_series(log, Phase.PHASE1)
+    assert np.nanmax(error[log.t > seconds - 2.0]) < 5.0  # degrees, the issue's tolerance
+    assert np.isfinite(error[-1])
+
+
+def test_the_unnormalized_paper_gain_breaks_a_thirty_swarm_up() -> None:
+    """κ = 2.1/(2π/30)² ≈ 48 is ten times the closed-loop bound; the rule's κ = 1 holds the formation."""
+    seconds = 15.0
+    overrides: dict[str, object] = {"intruder.enabled": False, "duration_s": seconds}
+    errors = {}
+    for kappa in (1.0, 2.1 / (TWO_PI / 30) ** 2):
+        log = run(load_scenario("swarm-30", {**overrides, "scaling.kappa": kappa}), 1003).log
+        late = formation_error_series(log, Phase.PHASE1)[log.t > seconds - 5.0]
+        errors[kappa] = float(np.sqrt(np.nanmean(late**2)))
+    stable, paper_gain = errors.values()
+    assert stable < 2.0 < 5.0 < paper_gain
+    assert flocking_module.SCALAR_MAX_NEIGHBOURS >= 29  # a 30-swarm runs the per-tick α-terms on floats
+
+
+@pytest.mark.parametrize("k", [12, 80])
+def test_alpha_terms_over_the_nearby_subset_equal_those_over_all(k: int) -> None:
+    """Per tick only the neighbours that can reach the α-range before the next scan are summed: the
+    acceleration equals the lattice's α-terms over every neighbour (brute force), between scans too."""
+    rng = np.random.default_rng(k)
+    agent = Flocking(FlockingParams())
+    start = np.vstack([[0.6, 0.1], [-0.2, -0.7], [0.9, 0.6], rng.uniform(-4.0, 4.0, (k - 3, 2))])
+    velocity = rng.normal(0.0, 0.3, (k, 2))
+    own_velocity = np.array([0.2, -0.1, 0.0])
+    agent.observe(0.0, np.c_[start, np.zeros(k)])
+    for _ in range(10):
+        agent.command(0.01, own_velocity, np.zeros(3), own_velocity)
+    # Second scan 0.1 s later: everyone moved; the own displacement is 0.1 s of own_velocity.
+    moved = start + 0.1 * velocity - 0.1 * own_velocity[:2]
+    agent.observe(0.1, np.c_[moved, np.zeros(k)])
+    assert agent._near[0].shape[0] < k
+    for tick in range(5):
+        u = agent.command(0.01, own_velocity, np.zeros(3), own_velocity).acceleration
+        elapsed = 0.01 * tick
+        known = ~np.isnan(agent.neighbour_velocities()[:, 0])
+        estimated = np.where(known[:, None], agent.neighbour_velocities(), 0.0)
+        rel = np.where(known[:, None], moved + (estimated - own_velocity[:2]) * elapsed, moved)
+        rel_velocity = np.where(known[:, None], estimated - own_velocity[:2], 0.0)
+        np.testing.assert_allclose(u[:2], agent.lattice.alpha_terms(rel, rel_velocity), atol=1e-12)
+        assert np.linalg.norm(u[:2]) > 0.1 and known[:3].all()
