@@ -540,8 +540,6 @@ def test_garbage_scenario_files_run_or_are_refused(capsys: pytest.CaptureFixture
         assert any(words in err for words in (str(path), "<root>", "base", ": must ", "unknown key", "parameter name"))
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError,
-                   reason="sim/scenario.py _read lets UnicodeDecodeError escape (fix proposed to its owner)")
 def test_a_scenario_file_that_is_not_utf8_is_refused(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     path = tmp_path / "binary.yaml"
     path.write_bytes(b"\x80\xffduration_s: 1\n")
@@ -549,8 +547,6 @@ def test_a_scenario_file_that_is_not_utf8_is_refused(capsys: pytest.CaptureFixtu
     assert status == 2 and str(path) in err
 
 
-@pytest.mark.xfail(strict=True, reason="PyYAML reads 1e-3 (YAML 1.2 float) as a string; sim/scenario.py's loader "
-                                       "needs a YAML 1.2 float resolver (fix proposed to its owner)")
 def test_exponent_notation_is_a_number(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     status, _ = _main(capsys, ["simulate", *BASE, "--param", "sensors.noise_std=2e-2", "--no-figures",
                                "--out", str(tmp_path / "o")])

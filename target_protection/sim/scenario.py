@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -299,6 +300,17 @@ def apply_scaling(scenario: Scenario) -> Scenario:
 
 # ---------------------------------------------------------------------------------------------- loading
 
+class ScenarioLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2 floats: ``1e-3`` and ``2E5`` are numbers (YAML 1.1, which
+    PyYAML implements, needs a dot and a signed exponent and would read them as strings)."""
+
+
+ScenarioLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
 def scenario_dirs() -> list[Path]:
     """Folders searched for ``NAME.yaml``, in order: package data, ament/pip ``share``, the source tree."""
     candidates = [Path(str(resources.files("target_protection"))) / "config" / "scenarios"]
@@ -343,7 +355,9 @@ def _read(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
         cycle = " -> ".join(p.name for p in (*chain, resolved))
         raise ParameterError("base", f"inheritance cycle: {cycle}")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=ScenarioLoader)  # a SafeLoader
+    except UnicodeDecodeError as error:
+        raise ParameterError("<file>", f"{path}: not UTF-8 text: {error}") from None
     except yaml.YAMLError as error:
         raise ParameterError("<file>", f"{path}: invalid YAML: {error}") from None
     if data is None:
@@ -369,7 +383,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, object]:
         if not sep or not key:
             raise ParameterError(item, "an override must be KEY=VALUE")
         try:
-            overrides[key] = yaml.safe_load(text)
+            overrides[key] = yaml.load(text, Loader=ScenarioLoader)  # a SafeLoader
         except yaml.YAMLError as error:
             raise ParameterError(key, f"invalid value {text!r}: {error}") from None
     return overrides
