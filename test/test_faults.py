@@ -291,11 +291,9 @@ def test_rejections_namespace_every_filters_counters() -> None:
     assert sum(counts.values()) == expected
 
 
-@pytest.mark.skipif(os.environ.get("TP_SKIP_ROS") == "1", reason="ROS tests disabled")
 def test_defender_node_republishes_the_last_command_at_a_refused_odometry_stamp() -> None:
     """A refused odometry sample (out of order, a far time jump) steps nothing, but the node still answers it
     with the last set-point at its stamp (a lock-stepped emulator waits for one per sample)."""
-    pytest.importorskip("rclpy")
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     import rclpy
     from rclpy.context import Context
@@ -349,9 +347,7 @@ def test_degraded_scenario_loads_and_runs(name: str) -> None:
 
 # ------------------------------------------------------------------------------------------ ROS: loss kills
 
-@pytest.mark.skipif(os.environ.get("TP_SKIP_ROS") == "1", reason="ROS tests disabled")
 def test_swarm_kills_a_lost_defender_at_its_loss_time(tmp_path: Path) -> None:
-    pytest.importorskip("rclpy")
     from target_protection.io.bag import read_log
     from target_protection.ros.swarm import run_swarm
     from target_protection.sim.scenario import parse_overrides
