@@ -5,11 +5,11 @@ call). ``defender_step_us`` is one Defender's whole 100 Hz tick (odometry, any s
 decide, command) over every tick of a headless paper run, update ticks included; the real-time
 factor ``realtime_factor["3"]`` comes from a separate untimed run of the same scenario and seed.
 
-Scale: ``defender_step_us_at[n]`` is the same mean tick over the first :data:`SCALE_WINDOW_S` of the
-``swarm`` scenario sized for n (``swarm-N``: start-up, Phase 1, the attack's detection and the flight
-to Target 2), the same window for every n so that the costs compare; ``realtime_factor[n]`` (n = 10,
-30, 100) is that run's simulated over wall time, the whole simulator with n independent brains on this
-one machine (the per-tick clock reads cost < 1 % of it).
+Scale: ``defender_step_us_at[n]`` (and its median, ``defender_step_p50_us_at``) is the same tick over
+the first :data:`SCALE_WINDOW_S` of the ``swarm`` scenario sized for n (``swarm-N``: start-up, Phase 1,
+the attack's detection and the flight to Target 2), the same window for every n so that the costs
+compare; ``realtime_factor[n]`` (n = 10, 30, 100) is that run's simulated over wall time, the whole
+simulator with n independent brains on this one machine (the per-tick clock reads cost < 1 % of it).
 """
 
 from __future__ import annotations
@@ -72,17 +72,20 @@ SCALE_SIZES = (3, 10, 30, 100)
 SCALE_WINDOW_S = 60.0  # s of each swarm run timed (the attack starts at 33 s)
 
 
-def _scale_timings(seed: int, sizes: Sequence[int]) -> tuple[dict[str, float], dict[str, float]]:
-    """(defender_step_us_at, realtime_factor) by swarm size, keys ``str(n)``."""
-    step_us: dict[str, float] = {}
-    realtime: dict[str, float] = {}
+def _scale_timings(seed: int, sizes: Sequence[int]) -> dict[str, dict[str, float]]:
+    """``defender_step_us_at`` (mean), ``defender_step_p50_us_at`` (median: robust to the preemptions of a
+    shared machine) and ``realtime_factor`` by swarm size, keys ``str(n)``."""
+    report: dict[str, dict[str, float]] = {"defender_step_us_at": {}, "defender_step_p50_us_at": {},
+                                           "realtime_factor": {}}
     for n in sizes:
         scenario = load_scenario("swarm", {"n_defenders": n, "duration_s": SCALE_WINDOW_S})
         result = run(scenario, seed, time_steps=True)
-        step_us[str(n)] = float(np.mean(result.step_ns)) / 1e3
+        steps = np.asarray(result.step_ns, dtype=float) / 1e3
+        report["defender_step_us_at"][str(n)] = float(steps.mean())
+        report["defender_step_p50_us_at"][str(n)] = float(np.median(steps))
         log = result.log
-        realtime[str(n)] = float((log.t[-1] + log.dt) / log.wall_time_s)
-    return step_us, realtime
+        report["realtime_factor"][str(n)] = float((log.t[-1] + log.dt) / log.wall_time_s)
+    return report
 
 
 def run_bench(seed: int = 0, sizes: Sequence[int] = SCALE_SIZES) -> dict[str, Any]:
@@ -96,8 +99,9 @@ def run_bench(seed: int = 0, sizes: Sequence[int] = SCALE_SIZES) -> dict[str, An
     report["defender_ticks"] = int(steps.size)
     untimed = run(scenario, seed).log
     report["realtime_factor"] = {"3": float((untimed.t[-1] + untimed.dt) / untimed.wall_time_s)}
-    step_at, realtime = _scale_timings(seed, sizes)
-    report["defender_step_us_at"] = step_at
-    report["realtime_factor"].update({n: factor for n, factor in realtime.items() if n != "3"})
+    scale = _scale_timings(seed, sizes)
+    report["defender_step_us_at"] = scale["defender_step_us_at"]
+    report["defender_step_p50_us_at"] = scale["defender_step_p50_us_at"]
+    report["realtime_factor"].update({n: factor for n, factor in scale["realtime_factor"].items() if n != "3"})
     report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return report
