@@ -415,6 +415,24 @@ def start_positions(rng: np.random.Generator, n: int, low: float = 0.6, high: fl
     return centred
 
 
+def _tracking_acceleration(q: np.ndarray, v: np.ndarray, velocity_cmd: np.ndarray,
+                           delay_line: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """SPEC §7's position loop (ω_n = 4 rad/s, ζ = 0.9) on the waypoint q + v dt and feed-forward v sent
+    ``len(delay_line)`` ticks ago (the 20 ms command lag); ``delay_line`` is advanced in place."""
+    delay_line.append((q + velocity_cmd * DT, velocity_cmd))
+    waypoint, feed_forward = delay_line.pop(0)
+    return 16.0 * (waypoint - q) + 7.2 * (feed_forward - v)
+
+
+def _limited_step(q: np.ndarray, v: np.ndarray, acceleration: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One DT step with |a| ≤ 3 m/s² and |v| ≤ 1 m/s (the Crazyflie-like limits): (q, v) after it."""
+    norm = np.maximum(np.linalg.norm(acceleration, axis=1), 1e-12)
+    acceleration = acceleration * np.minimum(1.0, 3.0 / norm)[:, None]
+    v = v + acceleration * DT
+    v = v * np.minimum(1.0, 1.0 / np.maximum(np.linalg.norm(v, axis=1), 1e-12))[:, None]
+    return q + v * DT, v
+
+
 def fly(n: int, seed: int, model: str, response_time: float = PARAMS.response_time, duration: float = 16.0,
         noise: float = 0.02) -> dict[str, Any]:
     """Flock of n Defenders toward a goal 5 m away moving at 0.3 m/s; each Defender in its own odom frame.
@@ -453,13 +471,8 @@ def fly(n: int, seed: int, model: str, response_time: float = PARAMS.response_ti
             out = agent.command(DT, R.T @ v[i], R.T @ (goal - q[i]), R.T @ goal_velocity)
             velocity_cmd[i], acceleration[i] = R @ out.velocity, R @ out.acceleration
         if model == "vehicle":
-            delay_line.append((q + velocity_cmd * DT, velocity_cmd))
-            waypoint, feed_forward = delay_line.pop(0)
-            acceleration = 16.0 * (waypoint - q) + 7.2 * (feed_forward - v)
-        acceleration *= np.minimum(1.0, 3.0 / np.maximum(np.linalg.norm(acceleration, axis=1), 1e-12))[:, None]
-        v = v + acceleration * DT
-        v *= np.minimum(1.0, 1.0 / np.maximum(np.linalg.norm(v, axis=1), 1e-12))[:, None]
-        q = q + v * DT
+            acceleration = _tracking_acceleration(q, v, velocity_cmd, delay_line)
+        q, v = _limited_step(q, v, acceleration)
         goal = goal + goal_velocity * DT
         distances = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2) + np.eye(n) * 1e9
         separation = min(separation, float(distances.min()))
@@ -549,13 +562,8 @@ def approach(params: FlockingParams, seed: int, duration: float = 15.0) -> tuple
             gx, gy = agent.rim_goal(own[:2], target[:2], radius)
             out = agent.command(DT, R.T @ v[i], np.array([gx, gy, target[2]]) - own, np.zeros(3))
             velocity_cmd[i] = R @ out.velocity
-        delay_line.append((q + velocity_cmd * DT, velocity_cmd))
-        waypoint, feed_forward = delay_line.pop(0)
-        acceleration = 16.0 * (waypoint - q) + 7.2 * (feed_forward - v)
-        acceleration *= np.minimum(1.0, 3.0 / np.maximum(np.linalg.norm(acceleration, axis=1), 1e-12))[:, None]
-        v = v + acceleration * DT
-        v *= np.minimum(1.0, 1.0 / np.maximum(np.linalg.norm(v, axis=1), 1e-12))[:, None]
-        q = q + v * DT
+        acceleration = _tracking_acceleration(q, v, velocity_cmd, delay_line)
+        q, v = _limited_step(q, v, acceleration)
         everyone = np.vstack([q, sitter])
         distances = np.linalg.norm(everyone[:, None, :] - everyone[None, :, :], axis=2) + np.eye(3) * 1e9
         separation = min(separation, float(distances.min()))

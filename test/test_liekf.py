@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from reference import jacobian
 from scipy.linalg import expm
 from scipy.stats import chi2
 
@@ -25,15 +26,6 @@ N_ISO = SIGMA**2 * np.eye(3)
 
 
 # ------------------------------------------------------------------------------------ helpers
-
-
-def jacobian(omega: float, speed: float) -> np.ndarray:
-    """SPEC §3's A, written out independently of the filter."""
-    A = np.zeros((6, 6))
-    A[0, 1], A[0, 4] = omega, 1.0
-    A[1, 0], A[1, 2] = -omega, speed
-    A[2, 3] = 1.0
-    return A
 
 
 def van_loan(A: np.ndarray, q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

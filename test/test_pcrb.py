@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from reference import jacobian
 from scipy.linalg import expm
 
 from target_protection.analysis.pcrb import (
@@ -25,15 +26,6 @@ DT = 0.01
 SIGMA = 0.02
 GROUND = TargetFilterParams()
 POSITION = [0, 1, 5]
-
-
-def jacobian(omega: float, speed: float) -> np.ndarray:
-    """SPEC §3's A, written out."""
-    A = np.zeros((6, 6))
-    A[0, 1], A[0, 4] = omega, 1.0
-    A[1, 0], A[1, 2] = -omega, speed
-    A[2, 3] = 1.0
-    return A
 
 
 def smooth_motion(rng: np.random.Generator, samples: int) -> tuple[np.ndarray, np.ndarray]:
