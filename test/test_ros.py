@@ -102,10 +102,14 @@ def test_parameters_are_validated_on_change(context: Context) -> None:
 def test_swarm_runs_one_process_per_defender_and_leaves_none(tmp_path: Path) -> None:
     from target_protection.ros.swarm import run_swarm
 
-    overrides = ["duration_s=8", "intruder.attack_start_s=6"]
+    overrides = ["duration_s=8", "intruder.attack_start_s=6", "defender.encirclement.k_omega=1.3"]
     scenario = load_scenario("paper", parse_overrides(overrides))
     record = run_swarm("paper", overrides, scenario, 7, tmp_path, rate=0, wall_timeout_s=120)
     pids = record["pids"]
+    # The scenario's Defender parameters reach every Defender process (its startup log lists them).
+    for name in scenario.defender_names:
+        log_text = (tmp_path / "logs" / f"{name}.log").read_text()
+        assert "parameters differing from the defaults:" in log_text and "encirclement.k_omega=1.3" in log_text
     assert len(set(pids.values())) == len(pids) == 4 and os.getpid() not in pids.values()
     for pid in pids.values():
         with pytest.raises(ProcessLookupError):

@@ -25,6 +25,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -62,6 +63,10 @@ class DefenderNode(Node):  # type: ignore[misc]
         self.defender = name
         self._declare_parameters()
         self.brain = DefenderBrain(self._parameters_from_ros({}))
+        defaults = flatten_dataclass(DefenderParams())
+        changed = {k: v for k, v in flatten_dataclass(self.brain.params).items() if v != defaults[k]}
+        self.get_logger().info("parameters differing from the defaults: "
+                               + (", ".join(f"{k}={v}" for k, v in changed.items()) or "none"))
         self._messages = Messages(RclpyTypes())
         self._frames = {t: (topics.frame(t.frame_id, name), topics.frame(t.child_frame_id, name))
                         for t in topics.DEFENDER_TOPICS}
@@ -155,18 +160,25 @@ class DefenderNode(Node):  # type: ignore[misc]
             self._published_phase = telemetry.phase
 
 
-def params_file_text() -> str:
-    """``config/defender.yaml``: every parameter at its default, as a ``--params-file`` for all Defenders."""
+def params_file_text(params: DefenderParams | None = None) -> str:
+    """A ``--params-file`` for all Defenders holding ``params`` (default: every default, i.e.
+    ``config/defender.yaml``)."""
     import yaml
 
-    values = {key: _ros_value(value) for key, value in flatten_dataclass(DefenderParams()).items()}
-    return (
+    values = {key: _ros_value(value) for key, value in flatten_dataclass(params or DefenderParams()).items()}
+    header = (
         "# Parameters of every Defender node: defender_node --name d1 --ros-args --params-file config/defender.yaml\n"
         "# Generated from the defaults in target_protection/core/params.py (units and meaning documented there)\n"
         "# by `defender_node --dump-params`; test_ros.py checks that the two agree.\n"
-        + yaml.safe_dump({"/**": {"ros__parameters": dotted_to_nested(values)}}, sort_keys=False,
-                         default_flow_style=None)
-    )
+        if params is None else "# Defender parameters of a launch (see target_protection/core/params.py)\n")
+    return header + yaml.safe_dump({"/**": {"ros__parameters": dotted_to_nested(values)}}, sort_keys=False,
+                                   default_flow_style=None)
+
+
+def write_params_file(params: DefenderParams, path: Path) -> Path:
+    """Write ``params`` as a ``--params-file`` at ``path``; returns ``path``."""
+    path.write_text(params_file_text(params))
+    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -22,7 +22,6 @@ by ``swarm`` replays to the swarm's own estimates (the same node code on the sam
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import struct
@@ -44,6 +43,7 @@ from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.bag import FORMAT, BagError, BagRecorder, read_inputs
 from target_protection.io.messages import Messages, RclpyTypes
+from target_protection.ros.defender_node import write_params_file
 from target_protection.ros.swarm import Children, RecorderNode, isolated_domain
 
 _PLAYED = {topics.ODOM, topics.SENSING_TARGET_GROUND, topics.SENSING_INTRUDER, topics.SENSING_FRIENDLIES}
@@ -168,13 +168,7 @@ class PlayerNode(Node):  # type: ignore[misc]
 
 def _params_file(bag: _Bag, out: Path) -> Path | None:
     """A ``--params-file`` with the bag's recorded Defender parameters (None: the nodes' defaults)."""
-    if bag.params is None:
-        return None
-    path = out / "defender_params.yaml"
-    # JSON turns the dataclasses' tuples into the lists a ROS parameter file holds.
-    nested = json.loads(json.dumps(dataclasses.asdict(bag.params)))
-    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": nested}}, sort_keys=False))
-    return path
+    return None if bag.params is None else write_params_file(bag.params, out / "defender_params.yaml")
 
 
 def run_replay(bag_path: Path, out: Path, *, tick_timeout_s: float = 2.0, startup_timeout_s: float = 60.0,

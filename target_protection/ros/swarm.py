@@ -41,6 +41,7 @@ from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.bag import BagRecorder
 from target_protection.io.messages import RclpyTypes
+from target_protection.ros.defender_node import write_params_file
 from target_protection.sim.scenario import Scenario
 
 _GRACE_S = 3.0
@@ -212,8 +213,9 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
             recorder = RecorderNode(bag, context=context)
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(recorder)
+            params_file = write_params_file(scenario.defender, out / "defender_params.yaml")
             for name in scenario.defender_names:
-                children.spawn_defender(name)
+                children.spawn_defender(name, params_file)
             children.spawn("emulator", [sys.executable, "-m", "target_protection.ros.emulator_node",
                                         "--scenario", scenario_name, "--seed", str(seed), "--rate", str(rate),
                                         "--stats", str(stats_file),
