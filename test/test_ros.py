@@ -136,7 +136,7 @@ def test_params_file_matches_the_defaults(context: Context) -> None:
 
     from target_protection.core.params import DefenderParams
     from target_protection.core.validation import from_mapping
-    from target_protection.ros.defender_node import params_file_text
+    from target_protection.io.params_file import params_file_text
 
     text = (REPO / "config" / "defender.yaml").read_text()
     assert text == params_file_text(), "regenerate: defender_node --dump-params > config/defender.yaml"

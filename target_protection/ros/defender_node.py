@@ -25,7 +25,6 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -42,11 +41,8 @@ from target_protection.core.validation import ParameterError, dotted_to_nested, 
 from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.messages import Messages, RclpyTypes
+from target_protection.io.params_file import params_file_text, ros_value
 from target_protection.ros.process import spin_and_shut_down, split_ros_args
-
-
-def _ros_value(value: Any) -> Any:
-    return list(value) if isinstance(value, tuple) else value
 
 
 def _core_value(value: Any) -> Any:
@@ -92,7 +88,7 @@ class DefenderNode(Node):  # type: ignore[misc]
             read_only = key.split(".")[0] not in RUNTIME_SECTIONS
             descriptor = ParameterDescriptor(description=f"DefenderParams.{key} (SI units; see core/params.py)",
                                              read_only=read_only)
-            self.declare_parameter(key, _ros_value(value), descriptor)
+            self.declare_parameter(key, ros_value(value), descriptor)
 
     def _parameters_from_ros(self, changes: dict[str, Any]) -> DefenderParams:
         current = {key: _core_value(self.get_parameter(key).value) for key in flatten_dataclass(DefenderParams())}
@@ -158,27 +154,6 @@ class DefenderNode(Node):  # type: ignore[misc]
         if telemetry.phase is not self._published_phase:
             self._pub[topics.MISSION_PHASE.name].publish(self._messages.phase(telemetry.phase))
             self._published_phase = telemetry.phase
-
-
-def params_file_text(params: DefenderParams | None = None) -> str:
-    """A ``--params-file`` for all Defenders holding ``params`` (default: every default, i.e.
-    ``config/defender.yaml``)."""
-    import yaml
-
-    values = {key: _ros_value(value) for key, value in flatten_dataclass(params or DefenderParams()).items()}
-    header = (
-        "# Parameters of every Defender node: defender_node --name d1 --ros-args --params-file config/defender.yaml\n"
-        "# Generated from the defaults in target_protection/core/params.py (units and meaning documented there)\n"
-        "# by `defender_node --dump-params`; test_ros.py checks that the two agree.\n"
-        if params is None else "# Defender parameters of a launch (see target_protection/core/params.py)\n")
-    return header + yaml.safe_dump({"/**": {"ros__parameters": dotted_to_nested(values)}}, sort_keys=False,
-                                   default_flow_style=None)
-
-
-def write_params_file(params: DefenderParams, path: Path) -> Path:
-    """Write ``params`` as a ``--params-file`` at ``path``; returns ``path``."""
-    path.write_text(params_file_text(params))
-    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:

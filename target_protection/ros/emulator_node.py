@@ -43,12 +43,35 @@ MARKER_PERIOD_TICKS = 10  # 10 Hz scene markers
 
 
 class TickStats:
-    """Per Defender: on-time commands and sensor-to-command latency (wall seconds)."""
+    """Per Defender: on-time ticks, and the latency from its odometry's publication to the arrival of
+    the last of its two commands for that stamp (wall seconds; late answers included)."""
+
+    HISTORY = 100  # stamps remembered per Defender for answers that come late
 
     def __init__(self, names: Sequence[str]) -> None:
         self.on_time = dict.fromkeys(names, 0)
         self.late = dict.fromkeys(names, 0)
         self.latency: dict[str, list[float]] = {name: [] for name in names}
+        self._sent: dict[str, dict[int, float]] = {name: {} for name in names}  # stamp ns → wall s
+        self._halves: dict[str, set[int]] = {name: set() for name in names}  # stamps with one command in
+
+    def sent(self, name: str, stamp: int, wall: float) -> None:
+        """Defender ``name``'s odometry stamped ``stamp`` (ns) was published at ``wall``."""
+        sent = self._sent[name]
+        sent[stamp] = wall
+        if len(sent) > self.HISTORY:
+            oldest = next(iter(sent))  # insertion order is stamp order
+            del sent[oldest]
+            self._halves[name].discard(oldest)
+
+    def command(self, name: str, stamp: int, wall: float) -> None:
+        """One of Defender ``name``'s two commands for ``stamp`` arrived at ``wall``."""
+        halves = self._halves[name]
+        if stamp not in halves:
+            halves.add(stamp)
+        elif stamp in self._sent[name]:
+            halves.discard(stamp)
+            self.latency[name].append(wall - self._sent[name][stamp])
 
     def summary(self) -> dict[str, Any]:
         result: dict[str, Any] = {}
@@ -60,6 +83,7 @@ class TickStats:
                 "on_time_fraction": self.on_time[name] / ticks if ticks else None,
                 "latency_median_ms": float(np.median(latency)) if latency.size else None,
                 "latency_p99_ms": float(np.percentile(latency, 99)) if latency.size else None,
+                "latency_max_ms": float(latency.max()) if latency.size else None,
             }
         return result
 
@@ -110,12 +134,12 @@ class EmulatorNode(Node):  # type: ignore[misc]
     def _on_command(self, name: str, store: dict[int, Any], message: Any) -> None:
         if name not in self._active:
             return  # a lost Defender whose process still runs: nothing would ever consume its commands
-        store[msgconv.to_nanoseconds(msgconv.stamp_of(message))] = message
+        stamp = msgconv.to_nanoseconds(msgconv.stamp_of(message))
+        store[stamp] = message
+        self.stats.command(name, stamp, time.perf_counter())
         now = msgconv.to_nanoseconds(self.world.t)
-        if now in self._positions[name] and now in self._velocities[name]:
-            self.stats.latency[name].append(time.perf_counter() - self._published_at)
-            if self.rate == 0 and self._started and self._all_commands_in(now):
-                self._tick()
+        if self.rate == 0 and self._started and stamp == now and self._all_commands_in(now):
+            self._tick()
 
     def _all_commands_in(self, now: int) -> bool:
         return all(now in self._positions[n] and now in self._velocities[n] for n in self.world.active_defenders())
@@ -170,9 +194,24 @@ class EmulatorNode(Node):  # type: ignore[misc]
 
     # ---------------------------------------------------------------- state
     def _publish_state(self) -> None:
+        """``/clock``, then every Defender's inputs (the time-critical part: each Defender's deadline is
+        the next tick), then the ground truth and the scene."""
         world, m = self.world, self._messages
         t = world.t
         self._truth[topics.CLOCK_TOPIC.name].publish(m.clock(t))
+        stamp = msgconv.to_nanoseconds(t)
+        for name in world.active_defenders():
+            out = self._out[name]
+            # Scans before odometry, friendlies last: the Defender then steps this tick with this tick's scan.
+            for scan in world.scans(name):
+                ground, intruder, friendlies = m.scan(scan, f"{name}/base_link")
+                if ground is not None:
+                    out[topics.SENSING_TARGET_GROUND.name].publish(ground)
+                if intruder is not None:
+                    out[topics.SENSING_INTRUDER.name].publish(intruder)
+                out[topics.SENSING_FRIENDLIES.name].publish(friendlies)
+            out[topics.ODOM.name].publish(m.odometry(world.odometry(name), f"{name}/odom", f"{name}/base_link"))
+            self.stats.sent(name, stamp, time.perf_counter())
         truth = world.truth
         self._truth[topics.TRUTH_TARGET_GROUND.name].publish(m.nav_odometry(
             msgconv.planar_body_content(t, truth.ground_position, truth.ground_heading, truth.ground_speed,
@@ -188,21 +227,10 @@ class EmulatorNode(Node):  # type: ignore[misc]
         index = {name: i for i, name in enumerate(world.defender_names)}
         for name in world.active_defenders():
             out, i = self._out[name], index[name]
-            odometry = world.odometry(name)
-            transform = truth.odom_from_world[i]
             out[topics.TRUTH_POSE.name].publish(m.pose_stamped(
                 msgconv.pose_content(t, truth.defender_positions[i], float(truth.defender_yaws[i])), "world"))
             out[topics.TRUTH_ODOM_FROM_WORLD.name].publish(m.transform_stamped(
-                msgconv.transform_content(t, transform), topics.frame("{ns}/odom", name), "world"))
-            # Scans before odometry, friendlies last: the Defender then steps this tick with this tick's scan.
-            for scan in world.scans(name):
-                ground, intruder, friendlies = m.scan(scan, f"{name}/base_link")
-                if ground is not None:
-                    out[topics.SENSING_TARGET_GROUND.name].publish(ground)
-                if intruder is not None:
-                    out[topics.SENSING_INTRUDER.name].publish(intruder)
-                out[topics.SENSING_FRIENDLIES.name].publish(friendlies)
-            out[topics.ODOM.name].publish(m.odometry(odometry, f"{name}/odom", f"{name}/base_link"))
+                msgconv.transform_content(t, truth.odom_from_world[i]), topics.frame("{ns}/odom", name), "world"))
         if world.tick % MARKER_PERIOD_TICKS == 0:
             self._markers.publish(self._scene_markers(truth))
         self._published_at = time.perf_counter()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import sys
 from collections.abc import Callable, Sequence
 
@@ -23,6 +24,9 @@ def spin_and_shut_down(node: Node, spin: Callable[[SingleThreadedExecutor], None
     run ``finish`` (if given) and release the node, the executor and the default context."""
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    # Everything built so far (modules, node, brain) lives until the end: keep it out of the garbage
+    # collector's full passes, which would otherwise stall a control tick now and then.
+    gc.freeze()
     try:
         spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):

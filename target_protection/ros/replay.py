@@ -43,7 +43,7 @@ from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.bag import FORMAT, BagError, BagRecorder, read_inputs
 from target_protection.io.messages import Messages, RclpyTypes
-from target_protection.ros.defender_node import write_params_file
+from target_protection.io.params_file import write_params_file
 from target_protection.ros.swarm import Children, RecorderNode, isolated_domain
 
 _PLAYED = {topics.ODOM, topics.SENSING_TARGET_GROUND, topics.SENSING_INTRUDER, topics.SENSING_FRIENDLIES}

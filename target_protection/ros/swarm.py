@@ -41,7 +41,7 @@ from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.bag import BagRecorder
 from target_protection.io.messages import RclpyTypes
-from target_protection.ros.defender_node import write_params_file
+from target_protection.io.params_file import write_params_file
 from target_protection.sim.scenario import Scenario
 
 _GRACE_S = 3.0
