@@ -10,8 +10,9 @@ feed-forward velocity. Odometry carries each body's current heading.
 
 Tick k at sim time t: step the world with the commands stamped t that have arrived (a Defender
 whose command is late holds its previous one, and the tick counts as *late*), then publish the new
-state. Ticks follow a fixed wall-clock schedule at ``rate``; after a late tick the next one comes at
-least half a period later instead of in a catch-up burst. With ``rate == 0`` the emulator runs in
+state. Ticks follow a fixed wall-clock schedule at ``rate`` (the node's timer); a tick that itself
+came more than half a period late restarts the schedule, so that the next one is a whole period later
+instead of a catch-up burst. With ``rate == 0`` the emulator runs in
 lock-step: it steps as soon as every active Defender's command for t has arrived (or after
 ``lockstep_timeout_s`` of wall time), which is as fast as the Defenders allow and makes ROS runs
 comparable with headless ones.
@@ -125,10 +126,11 @@ class EmulatorNode(Node):  # type: ignore[misc]
         self._active = set(self.world.active_defenders())
         self._events = 0
         self._started = False
-        # The timer polls; ticks follow a fixed schedule (see _on_timer).
+        # At rate > 0 the timer is the tick schedule itself (rcl timers keep a fixed phase and skip
+        # missed periods); in lock-step it only polls the start and the timeout.
         self._period = 0.0 if rate == 0 else self.world.dt / rate
-        self._next_tick = 0.0
-        self._timer = self.create_timer(0.001 if rate == 0 else self._period / 5, self._on_timer)
+        self._due = 0.0  # wall time the next scheduled tick is due, s
+        self._timer = self.create_timer(0.001 if rate == 0 else self._period, self._on_timer)
 
     # ---------------------------------------------------------------- commands
     def _on_command(self, name: str, store: dict[int, Any], message: Any) -> None:
@@ -151,23 +153,26 @@ class EmulatorNode(Node):  # type: ignore[misc]
                    for n in self.world.defender_names)
 
     def _on_timer(self) -> None:
+        now = time.perf_counter()
         if not self._started:
             # The world starts once every Defender is there, so that none misses its first samples.
             if self._ready():
                 self._started = True
                 self._publish_state()
+                self._timer.reset()  # the first tick a whole period after the first state
+                self._due = now + self._period
             return
-        now = time.perf_counter()
         if self.rate == 0:
             if now - self._published_at >= self._lockstep_timeout:
                 self._tick()
             return
-        if now < self._next_tick:
-            return
         self._tick()
-        # Ticks on a fixed wall-clock schedule, but never closer than half a period after a late one:
-        # a catch-up burst would leave the Defenders no time to answer (they get at least period/2).
-        self._next_tick = max(self._next_tick + self._period, now + 0.5 * self._period)
+        if now - self._due > 0.5 * self._period:
+            # This tick came late (a busy machine): restart the schedule from now, so that the
+            # Defenders get a whole period for their answer instead of a catch-up tick right away.
+            self._timer.reset()
+            self._due = now
+        self._due += self._period
 
     def _tick(self) -> None:
         if self.finished:
@@ -303,7 +308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if options.stats:
             Path(options.stats).write_text(json.dumps(node.stats.summary(), indent=2) + "\n")
 
-    spin_and_shut_down(node, lambda executor: spin_until_finished(node, executor), write_stats)
+    spin_and_shut_down(node, lambda executor: spin_until_finished(node, executor), write_stats, events=True)
     return 0
 
 

@@ -7,7 +7,8 @@ import sys
 from collections.abc import Callable, Sequence
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
 
@@ -18,11 +19,15 @@ def split_ros_args(argv: Sequence[str] | None) -> tuple[list[str], list[str]]:
     return args[: len(args) - len(ros_args)], ros_args
 
 
-def spin_and_shut_down(node: Node, spin: Callable[[SingleThreadedExecutor], None],
-                       finish: Callable[[], None] | None = None) -> None:
+def spin_and_shut_down(node: Node, spin: Callable[[Executor], None], finish: Callable[[], None] | None = None,
+                       *, events: bool = False) -> None:
     """Spin ``node`` in its own executor until ``spin`` returns, Ctrl-C or an external shutdown; then
-    run ``finish`` (if given) and release the node, the executor and the default context."""
-    executor = SingleThreadedExecutor()
+    run ``finish`` (if given) and release the node, the executor and the default context.
+
+    ``events``: rclpy's C++ ``EventsExecutor`` (experimental in Jazzy) instead of the Python
+    ``SingleThreadedExecutor``, for nodes that handle every topic of the run (the emulator): measured
+    here, it cuts the per-message cost enough that the Defenders' ticks stay on time on two cores."""
+    executor: Executor = EventsExecutor() if events else SingleThreadedExecutor()
     executor.add_node(node)
     # Everything built so far (modules, node, brain) lives until the end: keep it out of the garbage
     # collector's full passes, which would otherwise stall a control tick now and then.
