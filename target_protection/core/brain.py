@@ -203,9 +203,7 @@ class DefenderBrain:
         self.intruder.predict(t)
         ground, intruder = self._estimates()
         if self.gap_filter.initialized:
-            centre_filter = self.ground if _ENCIRCLED.get(self.mission.phase) == "ground" else self.intruder
-            # own_angular_rate takes a TargetEstimate: this one filter's covariance is brought up to date.
-            centre = centre_filter.estimate() if centre_filter.initialized else None
+            centre = ground if _ENCIRCLED.get(self.mission.phase) == "ground" else intruder
             own_rate = own_angular_rate(own, centre, self._own_rate, self.params.phase_filter.min_radius)
             self.gap_filter.predict(dt, own_rate, self._nominal_rate)
         self._advance_mission(t, False, None, own.position, ground, intruder)

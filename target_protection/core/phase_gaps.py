@@ -84,6 +84,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.stats import chi2
 
+from target_protection.core.liekf import TargetMean
 from target_protection.core.params import PhaseFilterParams
 from target_protection.core.types import Counters, Odometry, TargetEstimate, Vector
 from target_protection.core.validation import require_int_at_least, require_range
@@ -207,7 +208,8 @@ def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: fl
     return GapMeasurement((a_k, TWO_PI - a_j), (var_ahead, cov, var_behind), count)
 
 
-def own_angular_rate(own: Odometry, centre: TargetEstimate | None, fallback: float, min_radius: float) -> float:
+def own_angular_rate(own: Odometry, centre: TargetEstimate | TargetMean | None, fallback: float,
+                     min_radius: float) -> float:
     """The Defender's measured angular rate about the target, rad/s (CCW positive).
 
     ω = ((p − p̂) × (v − v̂))_z / |p − p̂|², horizontal components only: own position and velocity

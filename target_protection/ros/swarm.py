@@ -34,7 +34,7 @@ from typing import Any
 
 import rclpy
 from rclpy.context import Context
-from rclpy.experimental import EventsExecutor
+from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 
 from target_protection.io import messages as msgconv
