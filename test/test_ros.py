@@ -157,10 +157,11 @@ def test_params_file_matches_the_defaults(context: Context) -> None:
 def test_ros_bench_reduces_launch_records_to_the_worst_defender() -> None:
     from target_protection.ros.swarm_bench import highest_on_time_rate, launch_summary
 
-    def record(on_time: tuple[float, float], cpu: tuple[float | None, float]) -> dict[str, object]:
+    def record(on_time: tuple[float, float], cpu: tuple[float | None, float],
+               achieved: float = 1.0) -> dict[str, object]:
         stats = {name: {"ticks": 100, "on_time_fraction": f, "latency_median_ms": 1.0 + i, "latency_p99_ms": 5.0 * f}
                  for i, (name, f) in enumerate(zip(("d1", "d2"), on_time, strict=True))}
-        return {"outcome": "neutralized", "wall_time_s": 10.0, "tick_stats": stats,
+        return {"outcome": "neutralized", "wall_time_s": 10.0, "tick_stats": stats, "achieved_rate": achieved,
                 "cpu": {"d1": cpu[0], "d2": cpu[1], "emulator": 0.3, "launcher": 0.2}}
 
     row = launch_summary(record((0.995, 0.97), (0.2, 0.1)), ["d1", "d2"])
@@ -172,3 +173,7 @@ def test_ros_bench_reduces_launch_records_to_the_worst_defender() -> None:
     rows = {1.0: lost, 2.0: row, 4.0: launch_summary({"tick_stats": {}}, ["d1", "d2"])}
     assert highest_on_time_rate(rows) == 1.0
     assert highest_on_time_rate({2.0: row}) is None
+    # On time, but only because the overloaded run slowed down to 1.2 of the 2 asked for: not kept.
+    slowed = launch_summary(record((0.995, 0.999), (0.2, 0.1), achieved=1.2), ["d1", "d2"])
+    assert slowed["achieved_rate"] == 1.2
+    assert highest_on_time_rate({1.0: lost, 2.0: slowed}) == 1.0

@@ -227,7 +227,7 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
             started = time.monotonic()
             emulator = children.processes["emulator"]
             running = list(scenario.defender_names)
-            checked = 0.0
+            checked = clock_started = 0.0
             while recorder.outcome is None:
                 executor.spin_once(timeout_sec=0.1)
                 if time.monotonic() - checked < 0.1:
@@ -237,6 +237,7 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
                     break
                 if not cpu.started and recorder.now_s > 0.0:
                     cpu.start()
+                    clock_started = time.monotonic()
                 for name, t in recorder.removed:
                     if name in running:
                         running.remove(name)
@@ -246,6 +247,8 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
                 if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
                     raise TimeoutError(f"no outcome after {wall_timeout_s} s of wall time")
             record["cpu"] = cpu.stop() if cpu.started else None
+            # The rate the run really had: sim seconds per wall second from the first /clock on.
+            record["achieved_rate"] = recorder.now_s / (time.monotonic() - clock_started) if cpu.started else None
             for _ in range(50):  # the last messages in flight
                 executor.spin_once(timeout_sec=0.02)
             record["outcome"] = recorder.outcome

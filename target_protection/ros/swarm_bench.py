@@ -5,7 +5,8 @@ For each rate (sim seconds per wall second) the scenario runs as separate proces
 targets are about: the worst Defender's share of on-time ticks (its command published before the
 emulator's next tick), the sensor-to-command latency (median and p99, worst Defender), and the CPU
 share of one core per process over the simulated run. ``highest_on_time_rate`` is the highest rate
-tried at which every Defender still had at least :data:`ON_TIME_TARGET` of its ticks on time.
+tried at which every Defender still had at least :data:`ON_TIME_TARGET` of its ticks on time and the run
+kept its rate (``achieved_rate``: sim seconds per wall second from the first ``/clock``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from target_protection.ros.swarm import run_swarm
 from target_protection.sim.scenario import load_scenario, parse_overrides
 
 ON_TIME_TARGET = 0.99
+KEPT_RATE = 0.95  # share of the requested rate a run must achieve to count
 
 
 def launch_summary(record: Mapping[str, Any], defenders: Sequence[str]) -> dict[str, Any]:
@@ -35,6 +37,7 @@ def launch_summary(record: Mapping[str, Any], defenders: Sequence[str]) -> dict[
     return {
         "outcome": record.get("outcome"),
         "wall_time_s": record.get("wall_time_s"),
+        "achieved_rate": record.get("achieved_rate"),
         "on_time_fraction_min": worst("on_time_fraction", min),
         "latency_median_ms_max": worst("latency_median_ms", max),
         "latency_p99_ms_max": worst("latency_p99_ms", max),
@@ -46,9 +49,12 @@ def launch_summary(record: Mapping[str, Any], defenders: Sequence[str]) -> dict[
 
 
 def highest_on_time_rate(rows: Mapping[float, Mapping[str, Any]]) -> float | None:
-    """The highest rate whose worst Defender met :data:`ON_TIME_TARGET` (None if none did)."""
+    """The highest rate whose worst Defender met :data:`ON_TIME_TARGET` while the run kept that rate
+    (achieved ≥ :data:`KEPT_RATE` of it: a late emulator tick restarts the schedule, so an overloaded
+    run slows down instead of missing ticks); None if none did."""
     good = [rate for rate, row in rows.items()
-            if row["on_time_fraction_min"] is not None and row["on_time_fraction_min"] >= ON_TIME_TARGET]
+            if row["on_time_fraction_min"] is not None and row["on_time_fraction_min"] >= ON_TIME_TARGET
+            and row["achieved_rate"] is not None and row["achieved_rate"] >= KEPT_RATE * rate]
     return max(good) if good else None
 
 
