@@ -6,7 +6,7 @@
     control_rate_hz: 100.0
     target_ground:
       initial_std: [0.05, 0.05, 3.141592653589793, 0.5, 0.2, 0.05]
-      process_std: [0.015, 0.015, 0.1, 0.9, 0.1, 0.0001]
+      process_std: [0.015, 0.015, 0.1, 0.6, 0.07, 0.0001]
       measurement_std: 0.02
       gate_probability: 0.999
       lost_after_rejections: 3
@@ -18,6 +18,10 @@
       zupt_enter_speed: 0.02
       zupt_position_noise_scale: 0.1
       zupt_yaw_rate_std: 0.33
+      zupt_start_speed_std: 0.15
+      zupt_start_yaw_rate_std: 0.5
+      zupt_lateral_std: 0.03
+      zupt_entry_window_s: 1.0
     target_aerial:
       initial_std: [1.0, 1.0, 3.141592653589793, 0.5, 0.3, 0.2]
       process_std: [0.03, 0.03, 0.2, 0.3, 0.1, 0.07]
@@ -32,18 +36,23 @@
       zupt_enter_speed: 0.02
       zupt_position_noise_scale: 0.1
       zupt_yaw_rate_std: 0.33
-    phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.25, rate_time_constant: 0.5,
-      offset_drift_std: 0.03, measurement_std: 0.02, min_radius: 0.05, gap_guard: 0.05,
-      radial_band: 0.0, missing_scans: 8}
+      zupt_start_speed_std: 0.15
+      zupt_start_yaw_rate_std: 0.5
+      zupt_lateral_std: 0.03
+      zupt_entry_window_s: 1.0
+    phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.15, rate_time_constant: 0.5,
+      offset_drift_std: 0.03, measurement_std: 0.02, raw_centre_weight: 0.35, estimate_std: 0.019,
+      min_radius: 0.05, gap_guard: 0.05, radial_band: 0.0, missing_scans: 8}
     encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, omega_min: 0.0,
       omega_max: 3.0, phase_servo_limit: 0.2, approach_limit: 0.0, separation: 0.0,
-      height_over_ground: 0.5, height_over_intruder: 0.0}
+      join_clearance: 0.0, height_over_ground: 0.5, height_over_intruder: 0.0}
     flocking: {spacing: 0.95, interaction_ratio: 1.2, sigma_epsilon: 0.1, bump_h: 0.2,
       action_a: 5.0, action_b: 5.0, c1_alpha: 5.0, c2_alpha: 1.5, c1_gamma: 2.5, c2_gamma: 1.5,
       max_speed: 1.0, arrival_factor: 1.5, association_gate: 0.2, velocity_gain: 0.4,
       max_velocity_lead: 0.5, response_time: 0.14, rim_max_turn: 0.7853981633974483,
       rim_rank: false, rim_rank_turn_gain: 1.1}
-    neutralization: {shrink_rate: 0.25, r_stop: 0.02}
+    neutralization: {shrink_rate: 0.25, r_stop: 0.02, adaptive: true, breach_distance: 0.3,
+      breach_time_fraction: 0.5, max_shrink_rate: 0.6}
     mission: {r_detec: 3.5, r_safe: 1.0, detect_scans: 3, detect_window_s: 0.5, zone_hysteresis: 0.3,
       intruder_lost_timeout_s: 2.0, takeoff_tolerance: 0.05}
     yaw: {enabled: true, field_of_view: 6.283185307179586, fov_margin: 0.26, min_distance: 0.1,

@@ -6,6 +6,7 @@ import itertools
 import math
 import os
 import signal
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +19,10 @@ from target_protection.analysis.metrics import (
     respacing_time,
     settling_time,
 )
+from target_protection.analysis.pcrb import initial_covariance, position_bound, transition_matrices
 from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate
 from target_protection.core.brain import DefenderBrain
-from target_protection.core.params import DefenderParams
+from target_protection.core.params import DefenderParams, TargetFilterParams
 from target_protection.core.types import Odometry, Phase
 from target_protection.core.validation import ParameterError
 from target_protection.sim.runner import run
@@ -238,7 +240,8 @@ def test_bursts_against_the_real_attackers_track_never_pull_and_the_attack_is_st
                                        "sensors.spoof.intruder_scans": [6, 6], "sensors.spoof.ground_stream_s": None})
     metrics = compute_metrics(run(scenario, 4).log)
     assert metrics["event_times_s"]["detection"] > 16.0
-    assert 0.0 <= metrics["detection_latency_s"] <= 0.6
+    # Zones are decided on estimates (a few cm off): one scan (0.1 s) before the true entry is still right.
+    assert -0.15 <= metrics["detection_latency_s"] <= 0.6
     assert all(counts["intruder.gated"] >= 12 for counts in metrics["rejected_inputs"].values())
 
 
@@ -372,3 +375,60 @@ def test_swarm_kills_a_lost_defender_at_its_loss_time(tmp_path: Path) -> None:
     others = [j for j, name in enumerate(log.defenders) if name != "d3"]
     assert (log.phase[-1, others] == PHASE_CODE[Phase.PHASE1]).all()
     assert compute_metrics(log)["event_times_s"] is not None
+
+
+# ------------------------------------------------------------------------------ dropout: the bound itself
+
+DROPOUT = 0.3  # the ``dropout`` scenario's per-measurement loss
+
+
+def _scheduled_bound(truth: np.ndarray, measured: np.ndarray, params: TargetFilterParams, dt: float,
+                     sigma: float) -> np.ndarray:
+    """PCRB tr P_pos (m²) at every sample of every track, (M, K): analysis.pcrb's Riccati recursion along the
+    true (ω, v) of ``truth`` (M, K, 6), with a position update (σ m per axis) only where ``measured`` (M, K)."""
+    runs, samples, _ = truth.shape
+    position = [0, 1, 5]
+    P = np.broadcast_to(initial_covariance(params, sigma), (runs, 6, 6)).copy()
+    bound = np.empty((runs, samples))
+    for k in range(samples):
+        if k:
+            Phi, Q = transition_matrices(dt, truth[:, k - 1, 3], truth[:, k - 1, 4], params.process_std)
+            P = Phi @ P @ Phi.transpose(0, 2, 1) + Q
+            m = measured[:, k]
+            C = P[m][:, :, position]
+            P[m] -= C @ np.linalg.solve(C[:, position, :] + sigma**2 * np.eye(3), C.transpose(0, 2, 1))
+            P = 0.5 * (P + P.transpose(0, 2, 1))  # the subtraction loses symmetry, which Φ then amplifies
+        bound[:, k] = P[:, position, position].sum(axis=1)
+    return bound
+
+
+def test_dropout_raises_the_bound_itself_beyond_the_issues_1_2() -> None:
+    """Issue 4 asked for a ``dropout`` Phase 1 RMSE within 1.2× the clean one. On tracks of the filter's own
+    model (test_pcrb), the PCRB with only the fixes that survive 30 % dropout is ~1.3× the every-scan bound
+    in RMSE: no estimator with this model reaches 1.2× (the campaign's PCRB, analysis.pcrb.scheduled_bound,
+    uses each Defender's delivered fixes, so its ``efficiency`` measures the filter). This independent,
+    batched-over-tracks recursion
+    is checked against analysis.pcrb on the every-scan schedule first. On ``dropout`` seeds 1000–1019
+    this bound along the true trajectories, with each Defender's realized schedule, rises 1.25× and the
+    measured RMSE 1.29× (efficiency 1.01 clean, 1.04 dropout; config/scenarios/dropout.yaml)."""
+    from test_pcrb import DT, GROUND, SIGMA, simulate_model
+
+    rng = np.random.default_rng(21)
+    params = replace(GROUND, process_std=(0.015, 0.015, 0.1, 0.9, 0.05, 1e-3), zupt_enabled=False)
+    runs, samples, period = 120, 600, round(0.1 / DT)
+    truth = simulate_model(rng, runs, samples, params, initial_covariance(params, SIGMA))
+    every_scan = np.zeros((runs, samples), dtype=bool)
+    every_scan[:, ::period] = True
+    kept = every_scan & (rng.random((runs, samples)) >= DROPOUT)
+    kept[:, 0] = True  # both bounds start at the first fix
+    assert abs(kept[:, ::period].mean() - (1.0 - DROPOUT)) < 0.02
+    full = _scheduled_bound(truth, every_scan, params, DT, SIGMA)
+    for m in range(3):
+        reference = position_bound(DT, truth[m, :, 3], truth[m, :, 4], [0], period, params, SIGMA)[:, 0]
+        np.testing.assert_allclose(full[m], reference, rtol=1e-9)
+    dropped = _scheduled_bound(truth, kept, params, DT, SIGMA)
+    window = slice(100, None)  # after the prior is forgotten
+    ratio = math.sqrt(dropped[:, window].mean() / full[:, window].mean())
+    assert ratio > 1.2, ratio  # measured 1.30
+    # Fewer fixes can only loosen the bound, at every sample.
+    assert (dropped >= full * (1.0 - 1e-9)).all()

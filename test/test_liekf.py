@@ -237,7 +237,8 @@ def test_one_step_over_an_interval_equals_the_composed_ticks(coupled: bool) -> N
     rng = np.random.default_rng(21)
     for _ in range(25):
         dt, n = 0.01, int(rng.integers(2, 51))
-        omega, speed = float(rng.uniform(-2.5, 2.5)), float(rng.uniform(0.0, 0.5))
+        # speed 0 half of the time: the held model's Jacobian
+        omega, speed = float(rng.uniform(-2.5, 2.5)), float(rng.uniform(0.0, 0.5)) * int(rng.integers(0, 2))
         q = rng.uniform(0.005, 0.5, 6) ** 2
         L = rng.normal(size=(6, 6))
         P0 = 0.01 * (L @ L.T) + 1e-4 * np.eye(6)
@@ -362,12 +363,13 @@ def test_first_fix_starts_a_held_track_with_unknown_heading() -> None:
 @pytest.mark.parametrize("heading", [2.0, -2.9, 0.1])
 def test_heading_comes_from_the_first_displacement(heading: float) -> None:
     """From rest, whatever its heading (even opposite the θ̂ = 0 a lone fix starts with, which a
-    v̂ ≥ 0 filter could never turn around), the track leaves the hold on motion with the right heading."""
+    v̂ ≥ 0 filter could never turn around), the track leaves the hold on motion with the right heading
+    (within 1.2 s of the start: the held position, whose noise covers a start, follows it a little)."""
     truth = scripted_truth([(0.5, 0.0, 0.0), (3.5, 0.2, 0.0)], theta0=heading)
     for seed in range(5):
         liekf, log = run_filter(truth, np.random.default_rng(100 + seed))
         first = next(i for i, (_, e, _) in enumerate(log) if not e.stopped)
-        assert first * 0.1 < 0.5 + 1.0
+        assert first * 0.1 < 0.5 + 1.2
         for _, e, _ in log[first:]:
             assert abs(wrap_angle(e.heading - heading)) < 3.0 * math.sqrt(e.covariance[2, 2])
             assert e.speed >= 0.0
@@ -393,17 +395,19 @@ def assert_reacquired(truth: np.ndarray, log: list[tuple[int, TargetEstimate, Up
 
 @pytest.mark.parametrize("pin", [0.01, PARAMS.zupt_yaw_rate_std])
 def test_zupt_through_a_10_s_stop(pin: float) -> None:
-    """ZUPT holds the track through a 10 s stop and the pin bounds the heading variance.
+    """ZUPT holds the track through a 10 s stop and the held model bounds the heading variance.
 
-    While held, nothing but the heading noise and the pinned yaw-rate prior reach θ, so its
-    variance grows by at most q_θ t + σ_pin² t²; without ZUPT it grows through the yaw-rate random
+    While held, nothing but the heading noise, the yaw-rate prior (the pin at entry) and the start
+    hazard's yaw-rate noise q_ω,s reach θ (the held Jacobian has v̂ = 0: fixes carry no heading), so
+    from a held state (var θ₀, cov c₀, var ω₀) it grows by at most 2 c₀ t + var ω₀ t² + q_θ t +
+    q_ω,s t³/3, the information-free propagation; without ZUPT it grows through the yaw-rate random
     walk (> 0.7 rad by the end, SPEC §3 says ~2 rad with its settings). The heading is back within
     10° within 3 s of driving again.
     """
     params = replace(PARAMS, zupt_yaw_rate_std=pin)
     truth = stop_and_go(0.0)
     stop_start, go_start = 600, 1600
-    q_theta = params.process_std[2] ** 2
+    q_theta, q_start = params.process_std[2] ** 2, params.zupt_start_yaw_rate_std**2
     for seed in range(8):
         _, log = run_filter(truth, np.random.default_rng(200 + seed), params)
         settled = [(k, e) for k, e, _ in log if stop_start + 150 <= k < go_start]  # v has decayed
@@ -419,8 +423,8 @@ def test_zupt_through_a_10_s_stop(pin: float) -> None:
                 (k0, e0), (k1, e1) = run[0], run[-1]
                 t = (k1 - k0) * 0.01
                 longest = max(longest, t)
-                var0 = e0.covariance[2, 2]
-                bound = var0 + q_theta * t + (pin * t) ** 2 + 2 * pin * t * math.sqrt(var0)
+                var0, c0, w0 = e0.covariance[2, 2], e0.covariance[2, 3], e0.covariance[3, 3]
+                bound = var0 + 2 * c0 * t + w0 * t * t + q_theta * t + q_start * t**3 / 3
                 assert e1.covariance[2, 2] <= bound + 1e-12
         assert longest > 3.0
         assert_reacquired(truth, log, go_start)
@@ -436,6 +440,33 @@ def test_heading_is_reacquired_after_turning_in_place(pin: float) -> None:
     for seed in range(8):
         _, log = run_filter(truth, np.random.default_rng(300 + seed), params)
         assert_reacquired(truth, log, 1000)
+
+
+def test_a_slow_tight_drive_is_not_held() -> None:
+    """A target driving on at 0.08 m/s in a tight turn (SPEC §7 drive commands go down to 0.05 m/s) is
+    not judged stopped: v̂ (σ ≈ 0.05 m/s) dips below zupt_enter_speed, but the fixes of the entry
+    window fit a significant velocity. On v̂ alone (before) it was held at 38 % of its updates."""
+    truth = scripted_truth([(2.0, 0.25, 0.0), (8.0, 0.08, 1.0)])
+    held = []
+    for seed in range(10):
+        _, log = run_filter(truth, np.random.default_rng(400 + seed))
+        held += [e.stopped for k, e, _ in log if k >= 400]
+    assert np.mean(held) < 0.1
+
+
+def test_a_start_from_a_stop_is_covered_by_the_held_covariance() -> None:
+    """Monte Carlo (M = 40) over the 1.5 s after a stopped target drives off: the start hazard in the
+    held model keeps the per-instant average NEES under the χ²(6M)/M 99.9 % bound at every update,
+    while the track is still held and after. Without it (v decoupled and ω constant while held) the
+    average reached 45 about 0.5 s after the start."""
+    truth = scripted_truth([(3.0, 0.25, 0.3), (3.0, 0.0, 0.0), (3.0, 0.2, 0.0)])
+    go, runs = 600, 40
+    values = []
+    for seed in range(runs):
+        _, log = run_filter(truth, np.random.default_rng(500 + seed))
+        values.append([nees(e, *truth[k, 1:]) for k, e, _ in log if go <= k < go + 150])
+    average = np.mean(values, axis=0)
+    assert average.max() <= chi2.ppf(0.999, 6 * runs) / runs
 
 
 def ghost(rng: np.random.Generator, point: np.ndarray) -> np.ndarray:
@@ -835,13 +866,14 @@ def test_monte_carlo_nis_is_consistent_and_rmse_meets_the_target(monte_carlo: di
 
 
 def test_monte_carlo_nees_level(monte_carlo: dict[str, float]) -> None:
-    """Guard on the NEES level reached (≈ 0.6 of instants in band, mean ≈ 6.7; see the report)."""
-    assert 5.0 <= monte_carlo["nees_mean"] <= 8.0
-    assert monte_carlo["nees_in_band"] >= 0.45
+    """Guard on the NEES level reached (0.82 of instants in band, mean 5.9; 0.6 and 6.7 before the start
+    hazard and the entry test)."""
+    assert 5.0 <= monte_carlo["nees_mean"] <= 7.0
+    assert monte_carlo["nees_in_band"] >= 0.75
 
 
-@pytest.mark.xfail(strict=True, reason="NEES in band at ~60 % of instants, not 90 %: the random-walk (ω, v) model "
-                   "cannot follow SPEC §7's smoothed command steps and stop/go switches (an oracle stop "
-                   "detector reaches ~74 %); see the LIEKF report")
+@pytest.mark.xfail(strict=True, reason="NEES in band at ~82 % of instants, not 90 %: the random-walk (ω, v) model "
+                   "is pessimistic in steady driving (NEES ≈ 3.7) and overconfident right after SPEC §7's "
+                   "command steps (≈ 7); the per-instant average over runs mixes both; see the LIEKF report")
 def test_monte_carlo_nees_in_band_at_90_percent(monte_carlo: dict[str, float]) -> None:
     assert monte_carlo["nees_in_band"] >= 0.90

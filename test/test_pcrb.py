@@ -11,16 +11,21 @@ from reference import jacobian
 from scipy.linalg import expm
 
 from target_protection.analysis.pcrb import (
+    fix_schedule,
     initial_covariance,
     position_bound,
     run_pcrb,
+    scheduled_bound,
     summarize_pcrb,
     transition_matrices,
 )
+from target_protection.analysis.runlog import PHASE_CODE, RunLog
 from target_protection.core.liekf import TargetLIEKF, discretize
 from target_protection.core.params import TargetFilterParams
 from target_protection.core.se2 import exp_se2, log_se2, wrap_angle
-from target_protection.sim.scenario import load_scenario
+from target_protection.core.types import Phase
+from target_protection.sim.scenario import Scenario, load_scenario
+from target_protection.sim.world import World
 
 DT = 0.01
 SIGMA = 0.02
@@ -106,11 +111,13 @@ def test_phi_is_the_jacobian_of_the_true_flow_in_error_coordinates() -> None:
 # --------------------------------------------------------------------------------- recursion
 
 
-def tichavsky_reference(omega: np.ndarray, speed: np.ndarray, start: int, period: int, params: TargetFilterParams,
+def tichavsky_reference(omega: np.ndarray, speed: np.ndarray, fixes: np.ndarray, params: TargetFilterParams,
                         sigma: float) -> np.ndarray:
-    """Literal information-form recursion, tick by tick, with the filter's closed-form Φ and Q_d:
-    J_{k+1} = D22 − D21 (J_k + D11)⁻¹ D12; D11 = Φᵀ Q⁻¹ Φ, D12 = −Φᵀ Q⁻¹, D22 = Q⁻¹ (+ Hᵀ R⁻¹ H at scans)."""
+    """Literal information-form recursion, tick by tick, with the filter's closed-form Φ and Q_d, from the first
+    of ``fixes`` (K,) bool: J_{k+1} = D22 − D21 (J_k + D11)⁻¹ D12; D11 = Φᵀ Q⁻¹ Φ, D12 = −Φᵀ Q⁻¹,
+    D22 = Q⁻¹ (+ Hᵀ R⁻¹ H at fixes)."""
     K = len(omega)
+    start = int(np.argmax(fixes))
     out = np.full(K, np.nan)
     H = np.eye(6)[POSITION]
     info_meas = H.T @ H / sigma**2
@@ -121,7 +128,7 @@ def tichavsky_reference(omega: np.ndarray, speed: np.ndarray, start: int, period
         Phi, Q = discretize(DT, omega[k], speed[k], q)
         Qi = np.linalg.inv(Q)
         D11, D12 = Phi.T @ Qi @ Phi, -Phi.T @ Qi
-        D22 = Qi + (info_meas if (k + 1 - start) % period == 0 else 0.0)
+        D22 = Qi + (info_meas if fixes[k + 1] else 0.0)
         J = D22 - D12.T @ np.linalg.solve(J + D11, D12)
         out[k + 1] = np.trace(np.linalg.inv(J)[np.ix_(POSITION, POSITION)])
     return out
@@ -137,7 +144,9 @@ def test_recursion_equals_the_information_form_tick_by_tick(period: int) -> None
     assert np.isnan(bound[:3, 1]).all()
     np.testing.assert_array_equal(bound[:, 3], bound[:, 1])
     for i, start in enumerate(starts[:2]):
-        reference = tichavsky_reference(omega, speed, start, period, GROUND, SIGMA)
+        fixes = np.zeros(len(omega), dtype=bool)
+        fixes[start::period] = True
+        reference = tichavsky_reference(omega, speed, fixes, GROUND, SIGMA)
         np.testing.assert_allclose(bound[start:, i], reference[start:], rtol=1e-7)
 
 
@@ -175,6 +184,90 @@ def test_straight_line_without_heading_uncertainty_equals_a_textbook_kalman_filt
             py, pz = py * r / (py + r), pz * r / (pz + r)
         expected.append(Pa[0, 0] + py + pz)
     np.testing.assert_allclose(bound, expected, rtol=1e-6)
+
+
+def kalman_reference(omega: np.ndarray, speed: np.ndarray, fixes: np.ndarray, params: TargetFilterParams,
+                     sigma: float) -> np.ndarray:
+    """tr P_pos (K,) of a covariance-form Kalman filter in ξ's own order (x, y, θ, ω, v, z_g) along the true
+    (ω, v), with the filter's closed-form Φ and Q_d and a Joseph-form update at each of ``fixes`` (K,) bool
+    after the first, where it starts from initial_covariance; NaN before it."""
+    K = len(omega)
+    out = np.full(K, np.nan)
+    start = int(np.argmax(fixes))
+    H = np.eye(6)[POSITION]
+    R = sigma**2 * np.eye(3)
+    q = np.square(params.process_std)
+    P = initial_covariance(params, sigma)
+    out[start] = np.trace(P[np.ix_(POSITION, POSITION)])
+    for k in range(start + 1, K):
+        Phi, Q = discretize(DT, omega[k - 1], speed[k - 1], q)
+        P = Phi @ P @ Phi.T + Q
+        if fixes[k]:
+            gain = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+            keep = np.eye(6) - gain @ H
+            P = keep @ P @ keep.T + gain @ R @ gain.T
+        out[k] = np.trace(P[np.ix_(POSITION, POSITION)])
+    return out
+
+
+def test_bound_on_a_dropped_schedule_equals_a_kalman_riccati_recursion_on_it() -> None:
+    """Schedules with 30 % of the 10 Hz scans dropped, a 1.5 s burst of drops, irregular fixes (a real
+    sensor's) and none at all: each column is the Riccati recursion of a Kalman filter on exactly its fixes
+    (and the information form agrees); identical schedules share a result."""
+    rng = np.random.default_rng(8)
+    K, period = 500, 10
+    omega, speed = smooth_motion(rng, K)
+    fixes = np.zeros((K, 5), dtype=bool)
+    fixes[::period, 0] = rng.random(K // period) >= 0.3
+    fixes[0, 0] = True
+    fixes[4::period, 1] = True
+    fixes[104:254, 1] = False
+    fixes[17:, 2] = rng.random(K - 17) < 0.08
+    fixes[17, 2] = True
+    fixes[:, 4] = fixes[:, 0]
+    bound = scheduled_bound(DT, omega, speed, fixes, GROUND, SIGMA)
+    assert np.isnan(bound[:, 3]).all()
+    np.testing.assert_array_equal(bound[:, 4], bound[:, 0])
+    for i in range(3):
+        start = int(np.argmax(fixes[:, i]))
+        assert np.isnan(bound[:start, i]).all()
+        reference = kalman_reference(omega, speed, fixes[:, i], GROUND, SIGMA)
+        np.testing.assert_allclose(bound[start:, i], reference[start:], rtol=1e-8)
+    information = tichavsky_reference(omega, speed, fixes[:, 2], GROUND, SIGMA)
+    np.testing.assert_allclose(bound[17:, 2], information[17:], rtol=1e-7)
+    with pytest.raises(ValueError, match="samples"):
+        scheduled_bound(DT, omega[:-1], speed[:-1], fixes, GROUND, SIGMA)
+
+
+def test_dropping_fixes_never_lowers_the_bound() -> None:
+    """Nested schedules (each drops more of the previous one's scans, the first fix kept): the bound is
+    higher at every sample, strictly after the first drop; 30 % dropped costs most of the expected √(1/0.7)
+    in RMSE once the prior is forgotten."""
+    rng = np.random.default_rng(9)
+    K, period = 800, 10
+    omega, speed = smooth_motion(rng, K)
+    kept = np.zeros((K, 4), dtype=bool)
+    kept[::period, 0] = True
+    for j, drop in enumerate((0.1, 0.3, 0.6), start=1):
+        kept[:, j] = kept[:, j - 1] & (rng.random(K) >= drop)
+        kept[0, j] = True
+    bound = scheduled_bound(DT, omega, speed, kept, GROUND, SIGMA)
+    for j in range(1, 4):
+        assert (bound[:, j] >= bound[:, j - 1] * (1.0 - 1e-12)).all()
+        first_drop = int(np.argmax(kept[:, j - 1] & ~kept[:, j]))
+        assert (bound[first_drop:, j] > bound[first_drop:, j - 1]).all()
+    window = slice(200, None)
+    ratio = math.sqrt(bound[window, 2].mean() / bound[window, 0].mean())
+    assert 1.1 < ratio < 1.4, ratio
+
+
+def test_fix_schedule_takes_each_stamp_to_its_nearest_sample() -> None:
+    t: np.ndarray = 1700.0 + 0.01 * np.arange(50)  # a bag's clock
+    stamps = [np.array([1700.0, 1700.104, 1699.9952, 1700.4952, 1700.2, 1700.2039]), np.zeros(0)]
+    fixes = fix_schedule(t, stamps)
+    assert fixes.shape == (50, 2) and not fixes[:, 1].any()
+    # 1699.9952 is 0.48 samples before the first; 1700.4952 0.52 after the last (dropped).
+    np.testing.assert_array_equal(np.flatnonzero(fixes[:, 0]), [0, 10, 20])
 
 
 # -------------------------------------------------------------------------------- Monte Carlo
@@ -216,30 +309,34 @@ def _v_terms(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.sinc(w / np.pi), w * 0.5 * np.sinc(w / (2 * np.pi)) ** 2
 
 
-def oracle_ekf_errors(truth: np.ndarray, fixes: np.ndarray, params: TargetFilterParams, period: int,
+def oracle_ekf_errors(truth: np.ndarray, fixes: np.ndarray, params: TargetFilterParams, scheduled: np.ndarray,
                       P0: np.ndarray) -> np.ndarray:
     """Squared 3D position error (M, K) of an EKF on the LIEKF's equations whose Jacobians (Φ, Q) come from
-    the true (ω, v); its mean starts at the nominal state, its covariance at P0. Vectorised over runs."""
+    the true (ω, v), updated with ``fixes`` where ``scheduled`` (M, K) after sample 0; its mean starts at the
+    nominal state, its covariance at P0. Vectorised over runs."""
     M, K, _ = truth.shape
     est = np.tile([0.0, 0.0, 0.3, 0.2, 0.3, 0.2], (M, 1))
     P = np.broadcast_to(P0, (M, 6, 6)).copy()
     H = np.eye(6)[POSITION]
     errors = np.empty((M, K))
     for k in range(K):
-        if k and k % period == 0:
-            c, s = np.cos(est[:, 2]), np.sin(est[:, 2])
-            ex, ey = fixes[:, k, 0] - est[:, 0], fixes[:, k, 1] - est[:, 1]
-            z = np.column_stack([c * ex + s * ey, -s * ex + c * ey, fixes[:, k, 2] - est[:, 5]])
-            S = P[:, POSITION][:, :, POSITION] + SIGMA**2 * np.eye(3)
-            gain = P @ H.T @ np.linalg.inv(S)
+        runs = np.flatnonzero(scheduled[:, k]) if k else np.zeros(0, dtype=np.intp)
+        if runs.size:
+            e, Pm = est[runs], P[runs]
+            c, s = np.cos(e[:, 2]), np.sin(e[:, 2])
+            ex, ey = fixes[runs, k, 0] - e[:, 0], fixes[runs, k, 1] - e[:, 1]
+            z = np.column_stack([c * ex + s * ey, -s * ex + c * ey, fixes[runs, k, 2] - e[:, 5]])
+            S = Pm[:, POSITION][:, :, POSITION] + SIGMA**2 * np.eye(3)
+            gain = Pm @ H.T @ np.linalg.inv(S)
             delta = np.einsum("mij,mj->mi", gain, z)
-            P = P - gain @ H @ P
+            P[runs] = Pm - gain @ H @ Pm
             a, b = _v_terms(delta[:, 2])
             dx, dy = a * delta[:, 0] - b * delta[:, 1], b * delta[:, 0] + a * delta[:, 1]
-            est[:, 0] += c * dx - s * dy
-            est[:, 1] += s * dx + c * dy
-            est[:, 2] += delta[:, 2]
-            est[:, 3:] += delta[:, 3:]
+            e[:, 0] += c * dx - s * dy
+            e[:, 1] += s * dx + c * dy
+            e[:, 2] += delta[:, 2]
+            e[:, 3:] += delta[:, 3:]
+            est[runs] = e
         errors[:, k] = ((est[:, [0, 1, 5]] - truth[:, k, [0, 1, 5]]) ** 2).sum(axis=1)
         if k < K - 1:
             Phi, Q = transition_matrices(DT, truth[:, k, 3], truth[:, k, 4], params.process_std)
@@ -268,7 +365,9 @@ def test_monte_carlo_oracle_ekf_attains_the_bound_and_the_filter_stays_above_it(
     bound = np.empty((M, K))
     for m in range(M):
         bound[m] = position_bound(DT, truth[m, :, 3], truth[m, :, 4], [0], period, oracle_params, SIGMA)[:, 0]
-    mse = oracle_ekf_errors(truth, fixes, params, period, P0)
+    every_scan = np.zeros((M, K), dtype=bool)
+    every_scan[:, ::period] = True
+    mse = oracle_ekf_errors(truth, fixes, params, every_scan, P0)
     window = slice(100, K)  # after the prior has been forgotten
     ratio = mse[:, window].mean() / bound[:, window].mean()
     assert 0.93 < ratio < 1.08, ratio  # measured 1.03
@@ -290,15 +389,149 @@ def test_monte_carlo_oracle_ekf_attains_the_bound_and_the_filter_stays_above_it(
     assert liekf_mse[:, window].mean() / filter_bound[:, window].mean() > 0.97  # measured 1.08
 
 
+def test_monte_carlo_oracle_ekf_attains_the_scheduled_bound_under_dropout() -> None:
+    """Trajectories of the filter's own model, each with its own 30 % of the scans dropped: the oracle EKF
+    updated at the surviving fixes has (to within its linearization at the estimate) the MSE of the bound
+    on that schedule, which the every-scan bound understates by ~1.3× in RMSE."""
+    rng = np.random.default_rng(10)
+    params = replace(GROUND, process_std=(0.015, 0.015, 0.1, 0.9, 0.05, 1e-3), zupt_enabled=False,
+                     initial_std=(0.05, 0.05, 0.1, 0.3, 0.1, 0.05))
+    M, K, period = 300, 600, 10
+    P0 = initial_covariance(params, SIGMA)
+    truth = simulate_model(rng, M, K, params, P0)
+    fixes = truth[:, :, [0, 1, 5]] + rng.normal(0.0, SIGMA, (M, K, 3))
+    every_scan = np.zeros((M, K), dtype=bool)
+    every_scan[:, ::period] = True
+    kept = every_scan & (rng.random((M, K)) >= 0.3)
+    kept[:, 0] = True
+    bound = np.empty((M, K))
+    full = np.empty((M, K))
+    for m in range(M):
+        both = scheduled_bound(DT, truth[m, :, 3], truth[m, :, 4], np.column_stack([kept[m], every_scan[m]]),
+                               params, SIGMA)
+        bound[m], full[m] = both[:, 0], both[:, 1]
+    mse = oracle_ekf_errors(truth, fixes, params, kept, P0)
+    window = slice(100, K)
+    ratio = mse[:, window].mean() / bound[:, window].mean()
+    # Measured 1.08 (1.04–1.08 over seeds, 1.01–1.06 without drops, ±0.02 Monte Carlo): the oracle still
+    # rotates its innovations by its estimated heading, which the sparser fixes leave less certain.
+    assert 0.95 < ratio < 1.12, ratio
+    loss = math.sqrt(bound[:, window].mean() / full[:, window].mean())
+    assert 1.2 < loss < 1.4, loss
+
+
 # ------------------------------------------------------------------------------------ per run
 
 
-def test_run_pcrb_on_a_short_run() -> None:
-    from target_protection.analysis.metrics import compute_metrics
+SHORT = {"duration_s": 12.0, "intruder.attack_start_s": 8.0}
+Scans = dict[str, tuple[list[float], list[float], list[float]]]
+
+
+def _recorded_run(name: str, seed: int) -> tuple[RunLog, Scenario, Scans]:
+    """A short run, and what each Defender's scans delivered as the world handed them out (per Defender:
+    the capture stamps of all its scans, of those with a Target 1 point, of those with a Target 2 point)."""
     from target_protection.sim.runner import run
 
-    scenario = load_scenario("paper", {"duration_s": 12.0, "intruder.attack_start_s": 8.0})
-    log = run(scenario, 3).log
+    scenario = load_scenario(name, SHORT)
+    seen: Scans = {}
+
+    def on_tick(world: World, brains: object, commands: object) -> None:
+        for defender in world.active_defenders():
+            every, ground, intruder = seen.setdefault(defender, ([], [], []))
+            for scan in world.scans(defender):
+                every.append(scan.stamp)
+                if scan.target_ground is not None:
+                    ground.append(scan.stamp)
+                if scan.intruder is not None:
+                    intruder.append(scan.stamp)
+
+    return run(scenario, seed, on_tick=on_tick).log, scenario, seen
+
+
+@pytest.fixture(scope="module")
+def paper_run() -> tuple[RunLog, Scenario, Scans]:
+    return _recorded_run("paper", 3)
+
+
+@pytest.fixture(scope="module")
+def dropout_run() -> tuple[RunLog, Scenario, Scans]:
+    return _recorded_run("dropout", 1003)
+
+
+def _phase1_rows(log: RunLog) -> np.ndarray:
+    return np.asarray(log.phase == PHASE_CODE[Phase.PHASE1])
+
+
+def test_the_runner_records_the_scans_that_delivered_each_target(dropout_run: tuple[RunLog, Scenario, Scans]
+                                                                ) -> None:
+    """Under 30 % dropout: each Defender's fix stamps are exactly its delivered points' capture stamps, on
+    its 10 Hz scan grid, ~70 % of its scans; Target 2's only while it exists."""
+    log, _, seen = dropout_run
+    appeared = log.t[np.argmax(np.isfinite(log.intruder_position[:, 0]))]
+    for i, name in enumerate(log.defenders):
+        every, ground, intruder = (np.array(stamps) for stamps in seen[name])
+        np.testing.assert_array_equal(log.ground_fix_stamps[i], ground)
+        np.testing.assert_array_equal(log.intruder_fix_stamps[i], intruder)
+        np.testing.assert_allclose(np.diff(every), 0.1, atol=1e-9)
+        assert np.isin(ground, every).all() and np.isin(intruder, every).all()
+        assert 0.6 < len(ground) / len(every) < 0.8, len(ground) / len(every)
+        present = every[every >= appeared]
+        assert len(intruder) and intruder[0] >= appeared
+        assert 0.5 < len(intruder) / len(present) < 0.9
+
+
+def test_run_pcrb_updates_only_at_the_scans_that_delivered(dropout_run: tuple[RunLog, Scenario, Scans]) -> None:
+    """The Phase 1 bound of a dropout run is the Kalman Riccati recursion on each Defender's own surviving
+    fixes, averaged over its PHASE1 samples; with every scan counted instead it is lower, in both phases."""
+    from target_protection.analysis.metrics import compute_metrics
+
+    log, scenario, seen = dropout_run
+    metrics = compute_metrics(log)
+    doc = run_pcrb(log, scenario, metrics)
+    rows = _phase1_rows(log)
+    params = scenario.defender.target_ground
+    for i, name in enumerate(log.defenders):
+        fixes = np.zeros(len(log.t), dtype=bool)
+        fixes[np.rint(log.ground_fix_stamps[i] / DT).astype(int)] = True
+        reference = kalman_reference(log.ground_yaw_rate, log.ground_speed, fixes, params, SIGMA)
+        expected = math.sqrt(float(np.mean(reference[rows[:, i]])))
+        assert doc["phase1"]["bound_rmse_m"][name] == pytest.approx(expected, rel=1e-8)
+        measured = metrics["phases"]["phase1"]["target_rmse_m"][name]
+        assert doc["phase1"]["efficiency"][name] == pytest.approx(measured / expected, rel=1e-8)
+    every = [np.array(seen[name][0]) for name in log.defenders]
+    full = run_pcrb(replace(log, ground_fix_stamps=every, intruder_fix_stamps=every), scenario, metrics)
+    for key in ("phase1", "phase2"):
+        for name in log.defenders:
+            dropped, kept = doc[key]["bound_rmse_m"][name], full[key]["bound_rmse_m"][name]
+            assert (dropped is None) == (kept is None)
+            if dropped is not None:
+                assert dropped > 1.05 * kept, (key, name, dropped, kept)
+
+
+def test_a_clean_run_counts_every_scan(paper_run: tuple[RunLog, Scenario, Scans]) -> None:
+    """Without losses every scan delivers Target 1 (and Target 2 once it exists): the bound is the every-scan
+    one, from each Defender's first scan."""
+    from target_protection.analysis.metrics import compute_metrics
+
+    log, scenario, seen = paper_run
+    doc = run_pcrb(log, scenario, compute_metrics(log))
+    rows = _phase1_rows(log)
+    appeared = log.t[np.argmax(np.isfinite(log.intruder_position[:, 0]))]
+    for i, name in enumerate(log.defenders):
+        every = np.array(seen[name][0])
+        np.testing.assert_array_equal(log.ground_fix_stamps[i], every)
+        assert len(log.intruder_fix_stamps[i])
+        np.testing.assert_array_equal(log.intruder_fix_stamps[i], every[every >= appeared])
+        first = round(every[0] / DT)
+        bound = position_bound(DT, log.ground_yaw_rate, log.ground_speed, [first], 10, scenario.defender.target_ground,
+                               SIGMA)[:, 0]
+        assert doc["phase1"]["bound_rmse_m"][name] == pytest.approx(math.sqrt(np.mean(bound[rows[:, i]])), rel=1e-12)
+
+
+def test_run_pcrb_on_a_short_run(paper_run: tuple[RunLog, Scenario, Scans]) -> None:
+    from target_protection.analysis.metrics import compute_metrics
+
+    log, scenario, _ = paper_run
     metrics = compute_metrics(log)
     doc = run_pcrb(log, scenario, metrics)
     assert doc["measurement_std_m"] == SIGMA

@@ -10,7 +10,13 @@ from scipy.linalg import expm
 
 from target_protection.core.encirclement import phase_law
 from target_protection.core.params import PhaseFilterParams
-from target_protection.core.phase_gaps import GapMeasurement, PhaseGapFilter, measure_gaps, own_angular_rate
+from target_protection.core.phase_gaps import (
+    GapMeasurement,
+    PhaseGapFilter,
+    gap_centre,
+    measure_gaps,
+    own_angular_rate,
+)
 from target_protection.core.types import Odometry, TargetEstimate
 
 TWO_PI = 2.0 * math.pi
@@ -145,6 +151,44 @@ def test_covariance_against_monte_carlo_of_raw_noise(phases_deg: tuple[float, ..
     scale = math.sqrt(predicted[0, 0] * predicted[1, 1])
     assert empirical[0, 1] / scale == pytest.approx(predicted[0, 1] / scale, abs=0.03)
     assert (np.abs(errors.mean(axis=0)) < 3 * np.sqrt(np.diag(predicted) / samples) + 1e-4).all()
+
+
+def test_blended_centre_covariance_against_monte_carlo() -> None:
+    """Gaps about α·(raw target vector) + (1 − α)·(a target estimate with its own independent error σ_e):
+    the covariance measure_gaps predicts with gap_centre's σ matches the errors against the true gaps (brute
+    force), and the default blend beats both the raw vector alone and the estimate alone."""
+    rng = np.random.default_rng(8)
+    target = np.array([1.0, -2.0, 0.0])
+    positions = on_circle(np.radians([10.0, 135.0, 250.0]), np.array([0.5, 0.55, 0.45]), target)
+    target_rel, friendlies_rel = scan(positions, target, 0)
+    truth = reference_gaps(positions, target, 0)
+    defaults = PhaseFilterParams()
+    samples = 20000
+    variances = {}
+    for alpha in (1.0, defaults.raw_centre_weight, 0.0):
+        params = PhaseFilterParams(raw_centre_weight=alpha)
+        errors = np.empty((samples, 2))
+        for index in range(samples):
+            centre, std = gap_centre(target_rel + rng.normal(0, SIGMA, 3),
+                                     target_rel + rng.normal(0, params.estimate_std, 3), params)
+            m = measure_gaps(centre, friendlies_rel + rng.normal(0, SIGMA, friendlies_rel.shape), SIGMA, MIN_R,
+                             target_std=std)
+            assert m is not None
+            errors[index] = [wrapped(m.z[0] - truth[0]), wrapped(m.z[1] - truth[1])]
+        nominal = measure_gaps(target_rel, friendlies_rel, SIGMA, MIN_R, target_std=std)
+        assert nominal is not None
+        empirical, predicted = np.cov(errors.T), as_matrix(nominal.covariance)
+        assert np.diag(empirical) == pytest.approx(np.diag(predicted), rel=0.05)
+        scale = math.sqrt(predicted[0, 0] * predicted[1, 1])
+        assert empirical[0, 1] / scale == pytest.approx(predicted[0, 1] / scale, abs=0.03)
+        variances[alpha] = float(empirical[0, 0])
+    blend = variances[defaults.raw_centre_weight]
+    print("d_ahead σ, deg: " + ", ".join(f"α = {a}: {math.degrees(math.sqrt(v)):.2f}" for a, v in variances.items()))
+    assert blend < 0.8 * variances[1.0] and blend < variances[0.0]
+    # Without an estimate at the scan's stamp (a delayed scan) the centre is the raw vector.
+    raw = target_rel + 0.01
+    centre, std = gap_centre(raw, None, defaults)
+    assert centre is raw and std == defaults.measurement_std
 
 
 def test_one_neighbour_measurement_is_one_dimensional() -> None:
@@ -518,7 +562,7 @@ Series = np.ndarray
 
 def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
              offsets: tuple[float, float, float] = (0.0, 0.01, -0.01), markov: bool = False,
-             dropout: float = 0.0) -> tuple[Series, ...]:
+             dropout: float = 0.0, estimate: tuple[float, float] | None = None) -> tuple[Series, ...]:
     """Three Defenders on r = 0.5 m around a target; Defender 0's filter, fed its own true rate.
 
     The ego, its leader and its follower turn at ω_d + offsets[0, 1, 2] (ω_d = 1 rad/s), the ego
@@ -530,7 +574,9 @@ def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
     100 Hz. Returns, at each scan after 2 s: filtered and raw d_ahead errors (rad), the raw variance
     R_aa from measure_gaps, the gap NEES, and the errors of the leader's and follower's rate states.
     With ``dropout`` each friendly is unseen in a scan with that probability (a separate stream); the
-    raw error is then NaN in scans without the leader.
+    raw error is then NaN in scans without the leader. With ``estimate`` = (σ_e m, τ_e s) the gaps are
+    measured about :func:`gap_centre` of the raw target vector and a target estimate whose error is an
+    AR(1) process per axis (stationary σ_e, correlation time τ_e, its own stream), as the brain does.
     """
     rng = np.random.default_rng(seed)
     lost = np.random.default_rng(seed + 1000)
@@ -543,6 +589,8 @@ def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
         deviation = np.array([offset, *(beta + offset)])
     decay = math.exp(-dt / params.rate_time_constant)
     f = PhaseGapFilter(params)
+    estimated = np.random.default_rng(seed + 2000)
+    estimate_error = np.zeros(3) if estimate is None else estimated.normal(0.0, estimate[0], 3)
     filtered, raw, raw_var, nees, rate_errors = [], [], [], [], []
     for step in range(int(duration / dt)):
         if step % 10 == 0:
@@ -550,7 +598,13 @@ def simulate(params: PhaseFilterParams, seed: int, duration: float = 30.0,
             target_rel, friendlies_rel = scan(positions, target, 0)
             noisy = friendlies_rel + rng.normal(0, SIGMA, (2, 3))
             seen = lost.random(2) >= dropout
-            m = measure_gaps(target_rel + rng.normal(0, SIGMA, 3), noisy[seen], SIGMA, MIN_R)
+            centre, centre_std = target_rel + rng.normal(0, SIGMA, 3), SIGMA
+            if estimate is not None:
+                step_decay = math.exp(-10 * dt / estimate[1])
+                estimate_error = step_decay * estimate_error + estimated.normal(
+                    0.0, estimate[0] * math.sqrt(1.0 - step_decay**2), 3)
+                centre, centre_std = gap_centre(centre, target_rel + estimate_error, params)
+            m = measure_gaps(centre, noisy[seen], SIGMA, MIN_R, target_std=centre_std)
             if m is None:
                 f.miss()
             else:
@@ -591,6 +645,27 @@ def test_filtered_gaps_beat_raw_measurements() -> None:
     # a quiet scene is filtered less than it could be.
     assert rmse_filtered < 0.6 * rmse_raw
     assert rmse_filtered < 3.0
+
+
+def test_blended_centre_beats_the_raw_target_vector() -> None:
+    """Against the truth, with a target estimate as good as Target 1's filter in Phase 1 (≈ 15 mm per
+    horizontal axis, correlated over ≈ 0.3 s, checked on seeds 1000–1001) and neighbours wandering as in
+    the closed loop (Gauss–Markov rates of the default σ): the default blend beats the raw vector alone.
+    (The simulated estimate's error is independent of the raw noise; the real filter's is not quite.)"""
+    def rmse_deg(alpha: float, markov: bool) -> float:
+        errors = [simulate(PhaseFilterParams(raw_centre_weight=alpha), seed, duration=20.0, markov=markov,
+                           estimate=(0.015, 0.3))[0] for seed in range(30, 36)]
+        return math.degrees(float(np.sqrt(np.mean(np.concatenate(errors) ** 2))))
+
+    blend = PhaseFilterParams().raw_centre_weight
+    for markov in (False, True):
+        raw, blended = rmse_deg(1.0, markov), rmse_deg(blend, markov)
+        print(f"d_ahead RMSE ({'wandering' if markov else 'steady'} rates): raw centre {raw:.2f} deg, "
+              f"blend {blended:.2f} deg")
+        # Steady rates let the filter average the raw vector's white noise over many scans, which the
+        # estimate's correlated error does not allow: no gain there (2.61° both), but no loss either.
+        # Wandering rates shorten that average to a few scans: 3.00° → 2.67° (6 × 180 scans).
+        assert blended < (0.93 if markov else 1.02) * raw
 
 
 def test_dropout_costs_little_accuracy() -> None:

@@ -106,6 +106,13 @@ def test_any_n_by_parameter_rescales_and_bad_rules_are_refused() -> None:
     assert fifty == replace(load_scenario("swarm-100", {"n_defenders": 50}), name="swarm-10")  # one rule
     wide = load_scenario("swarm-30", {"scaling.spacing_m": 0.75})
     assert wide.defender.encirclement.r_min == pytest.approx(0.75 / (2.0 * math.sin(math.pi / 30)))
+    # The margin sizes the circle for equal gaps d_min + margin apart, the layout keeps d_min.
+    margin = load_scenario("swarm-30", {"scaling.spacing_margin_m": 0.25})
+    assert margin.defender.encirclement == wide.defender.encirclement
+    assert margin.layout.min_separation_m == 0.5 and apply_scaling(margin) == margin
+    with pytest.raises(ParameterError) as info:
+        load_scenario("swarm-30", {"scaling.spacing_margin_m": -0.1})
+    assert info.value.key == "scaling.spacing_margin_m"
     with pytest.raises(ParameterError) as info:
         load_scenario("swarm-30", {"scaling.transit_speed_m_s": 0.2})
     assert info.value.key == "scaling.transit_speed_m_s"
@@ -271,6 +278,51 @@ def test_approach_limit_bounds_the_waypoint_radius_and_keeps_the_angular_rate() 
     own = np.array([2.0, 0.0, 0.7])
     assert math.hypot(*encircle(own, target, np.zeros(2), None, unlimited, 0.01, 0.7).position[:2]) == 8.0
 
+
+
+def test_join_floor_is_the_lowest_radius_clear_of_every_lower_neighbour() -> None:
+    """Brute force along the own radial: at every radius from the floor outward the own point is at least
+    the clearance from each neighbour more than half a clearance nearer the centre, and just below the
+    floor some such neighbour is nearer than the clearance; ring-mates and far neighbours set no floor."""
+    rng = np.random.default_rng(11)
+    clearance = 0.45
+    centre = np.array([1.0, -3.0])
+    for _ in range(200):
+        bearing = rng.uniform(-math.pi, math.pi)
+        own = centre + 8.9 * np.array([math.cos(bearing), math.sin(bearing)])
+        k = int(rng.integers(1, 8))
+        angles = bearing + rng.normal(0.0, 0.08, k)
+        points = centre + rng.uniform(7.6, 9.2, (k, 1)) * np.c_[np.cos(angles), np.sin(angles)]
+        agent = Flocking(FlockingParams())
+        agent.observe(0.0, np.c_[points - own, np.zeros(k)])
+        floor = agent.join_floor(own, centre, clearance)
+        unit = (own - centre) / np.linalg.norm(own - centre)
+        lower = (points - centre) @ unit < 8.9 - 0.5 * clearance
+        radii = np.linspace(0.0, 12.0, 24001)
+        line = centre + radii[:, None] * unit
+        distance = np.linalg.norm(line[:, None, :] - points[None, lower], axis=2).min(axis=1, initial=np.inf)
+        inside = distance < clearance
+        expected = float(radii[inside].max()) if inside.any() else 0.0
+        assert floor == pytest.approx(expected, abs=1e-3)
+        assert agent.join_floor(own, centre, 0.0) == 0.0
+    # A ring-mate at the own radius and 0.3 m beside it does not lift the floor; one 0.6 m below does.
+    agent = Flocking(FlockingParams())
+    agent.observe(0.0, np.array([[0.0, 0.3, 0.0], [-0.6, 0.1, 0.0]]))
+    assert agent.join_floor(np.array([8.0, 0.0]), np.zeros(2), clearance) == pytest.approx(
+        7.4 + math.sqrt(clearance**2 - 0.01))
+
+
+def test_radius_floor_holds_a_newcomer_above_the_ring_within_the_approach_limit() -> None:
+    params = replace(EncirclementParams(), r_min=8.0, approach_limit=0.2, k_r=0.0)
+    target = np.zeros(3)
+    for rho, floor, expected in ((8.9, 8.4, 8.7), (8.9, 9.2, 9.1), (8.9, 0.0, 8.7), (8.9, 8.8, 8.8)):
+        own = np.array([rho * math.cos(0.3), rho * math.sin(0.3), 0.7])
+        cmd = encircle(own, target, np.zeros(2), (0.05, 0.07), params, 0.01, 0.7, radius_floor=floor)
+        assert math.hypot(cmd.position[0], cmd.position[1]) == pytest.approx(expected)
+        assert cmd.radius == 8.0
+    own = np.array([8.9, 0.0, 0.7])  # the collapse ignores the floor
+    collapse = encircle(own, target, np.zeros(2), None, params, 0.01, 0.0, radius=3.0, radius_floor=9.0)
+    assert math.hypot(collapse.position[0], collapse.position[1]) == pytest.approx(3.0)
 
 # ---------------------------------------------------------------- short headless runs
 @pytest.mark.parametrize(("n", "seconds"), [(10, 20.0), (30, 20.0), (100, 12.0)])

@@ -13,6 +13,7 @@ defender:
   encirclement:
     approach_limit: 0.2   # m: close in on the circle at ~0.4 m/s so the phase law can spread first
     separation: 0.7       # m: waypoint pushed off neighbours nearer than this (the phase law sees angles)
+    join_clearance: 0.45  # m: a newcomer waits this far above a Defender already on the circle beneath it
   phase_filter:
     radial_band: 0.95     # m: neighbours on the circle only (not those still flying round outside it)
   flocking:

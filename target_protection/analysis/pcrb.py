@@ -3,8 +3,8 @@
 **What is bounded.** The bound is that of the filter's *own* model (SPEC §3, :mod:`target_protection.core.liekf`):
 the constant-velocity unicycle on SE(2) × R³ with white process noise of spectral densities
 ``process_std²`` (random-walk ω, v, z_g; pose noise in the body frame), observed in position (x, y, z_g)
-at every scan with the sensor's noise. For a target that moved that way, no estimator that sees the
-same scans can have a smaller mean squared error; for the simulated operator (piecewise-constant
+at the scans that delivered it, with the sensor's noise. For a target that moved that way, no estimator
+that sees the same scans can have a smaller mean squared error; for the simulated operator (piecewise-constant
 commands, smoothed) the model is only an approximation, and the true trajectory is where the bound's
 Jacobians are evaluated. It is the relevant yardstick for the filter because it removes model mismatch
 from the comparison: RMSE / bound measures what the filter's implementation (one-fix initialization,
@@ -26,18 +26,28 @@ noise σ² per axis the body-frame rotation T R_i N_r R_iᵀ Tᵀ of the measure
 frame, so the bound needs only the true yaw rate and speed and is the same in every Defender's odom
 frame. J_0⁻¹ is the covariance the filter starts from at its first fix (which that start consumes).
 
-**Measurement schedule.** Every scan of the Defender from its first fix on, at the capture stamps,
-with the scenario's sensor σ (not the filter's assumed one: the bound is about the data). Dropouts,
-field-of-view and range limits, outliers and latency only remove information, and odometry drift only
-adds process noise, so under them the bound stays valid and becomes looser.
+**Measurement schedule.** The realized one: an update at the capture stamp of every scan that
+delivered that target's point to that Defender (the run log's ``ground_fix_stamps`` /
+``intruder_fix_stamps``), from the first such scan on, with the scenario's sensor σ (not the filter's
+assumed one: the bound is about the data). Dropouts lose points independently of the state and the
+noise, so the bound conditioned on which scans delivered stays valid, and it charges their information
+loss to the data, not to the filter (every-scan updates would credit the filter with fixes it never
+got). Field-of-view and range losses depend on the geometry, so weakly on past estimates through the
+Defenders' flight; conditioning on them is the usual detection-sequence bound (exact for the flight
+taken as given). Outliers (counted as fixes), latency (the fix is credited at its capture stamp, before
+the filter receives it) and odometry drift (process noise the model leaves out) make the bound looser,
+never invalid.
 
 **Per run** (:func:`run_pcrb`): the bound on the 3D position RMSE over the instants the SPEC §9 metric
 uses, sqrt(mean over the Defender's samples in the phase of tr P_pos) with P_pos = P at (x, y, z_g)
 (the first-order covariance of the odom-frame position), for Target 1 in PHASE1 and Target 2 in PHASE2
 (its unicycle description: heading = direction of the horizontal velocity, v = horizontal speed,
 ω = the heading's rate), and the efficiency = measured RMSE / bound; also over the samples where the
-target truly moves only (``moving_efficiency``): on ``paper`` seeds 0–49 the efficiency is 0.96 overall
-and 0.995 while Target 1 moves (the ZUPT hold beats the moving model's bound while it stands: 0.73 on seed 0).
+target truly moves only (``moving_efficiency``). Campaign, seeds 0–19, Target 1 in PHASE1: ``paper`` bound
+0.0209 m (the every-scan one to rounding: no scan loses Target 1), RMSE 0.0211 m, efficiency 1.01 (1.02
+while it moves); ``dropout`` bound 0.0266 m (1.27× the every-scan one, 1.21–1.44 over runs), RMSE
+0.0280 m, efficiency 1.06 (1.07; 1.34 against every scan). Target 2 in PHASE2: efficiency 0.77 in both
+(the aerial profile's inflated process noise makes its model's bound loose for the smooth attacker).
 """
 
 from __future__ import annotations
@@ -143,116 +153,99 @@ def initial_covariance(params: TargetFilterParams, measurement_std: float) -> Fl
     return np.diag(diagonal)
 
 
-def position_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, starts: Sequence[int], period: int,
-                   params: TargetFilterParams, measurement_std: float) -> FloatArray:
-    """(K, n) PCRB of the position MSE, tr P_pos (m²), at every sample k for each of n Defenders.
+def scheduled_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, fixes: NDArray[np.bool_],
+                    params: TargetFilterParams, measurement_std: float) -> FloatArray:
+    """(K, n) PCRB of the position MSE, tr P_pos (m²), at every sample k for each of n measurement schedules.
 
-    The truth's yaw rate (rad/s) and forward speed (m/s) are sampled every dt s, (K,); Defender i's
-    first fix is at sample ``starts[i]`` (negative or >= K: none) and its scans every ``period`` samples
-    after it; a sample is read after that sample's scan (the posterior at scans, the prediction
-    between). NaN before the first fix. ``params`` gives the model (process_std, initial_std);
-    ``measurement_std`` the sensor's σ per axis, m.
+    The truth's yaw rate (rad/s) and forward speed (m/s) are sampled every dt s, (K,); ``fixes`` (K, n)
+    marks the samples at which schedule i has a position fix (a scan captured then that delivered the
+    target's point). Schedule i starts at its first fix from :func:`initial_covariance` (that start
+    consumes the fix), then is predicted every sample and updated at each later fix; a sample is read
+    after its fix. NaN before the first fix and in schedules without one. ``params`` gives the model
+    (process_std, initial_std); ``measurement_std`` the sensor's σ per axis, m.
 
-    Cost: one vectorised pass for the transition matrices, a loop over scan intervals (all distinct first
-    fixes at once) for the Riccati recursion, and a vectorised pass for the samples between scans.
+    Cost: one vectorised pass for the transition matrices, then one loop over the samples from the
+    earliest first fix, all distinct schedules at once (the truth, hence Φ and Q, is shared).
     """
     omega = np.asarray(yaw_rate, dtype=float)
     v = np.asarray(speed, dtype=float)
-    K, n = len(omega), len(starts)
+    fixes = np.asarray(fixes, dtype=bool)
+    K, n = fixes.shape
+    if len(omega) != K or len(v) != K:
+        raise ValueError(f"yaw_rate and speed need the schedule's {K} samples, have {len(omega)} and {len(v)}")
     bound = np.full((K, n), np.nan)
-    live = [i for i, s in enumerate(starts) if 0 <= s < K]
-    if not live or period < 1:
+    live = np.flatnonzero(fixes.any(axis=0))
+    if not live.size:
         return bound
-    # State reordered to (x, y, z_g, θ, ω, v): the measured block is the leading 3×3 (views, no copies).
-    # Transitions k → k + 1 for k < K − 1, and at index K − 1 a pad (Φ = I, Q = 0) for samples past the end.
-    Phi = np.empty((K, 6, 6))
-    Q = np.zeros((K, 6, 6))
-    Phi_k, Q_k = transition_matrices(dt, omega[:-1], v[:-1], params.process_std)
-    Phi[:-1], Q[:-1] = Phi_k[:, _ORDER][:, :, _ORDER], Q_k[:, _ORDER][:, :, _ORDER]
-    Phi[-1] = np.eye(6)
-    # Defenders with the same first fix have the same bound (it depends on the truth and the scan times only).
-    first, inverse = np.unique(np.array([starts[i] for i in live]), return_inverse=True)
-    u = len(first)
-    intervals = int(np.max(-(-(K - 1 - first) // period)))  # scans after the first, past the end included
-    # ticks[d, m, j]: the transition index of step j of interval m from first fix d (clipped to the pad).
-    ticks = (first[:, None, None] + period * np.arange(intervals)[None, :, None] + np.arange(period)[None, None, :])
-    ticks = np.minimum(ticks, K - 1)
+    # Identical schedules share one recursion.
+    schedules, inverse = np.unique(fixes[:, live], axis=1, return_inverse=True)
+    first = np.argmax(schedules, axis=0)
+    begin = int(first.min())
+    first_fix = first.tolist()
+    # State reordered to (x, y, z_g, θ, ω, v): the measured block is the leading 3×3 (slices are views).
+    Phi, Q = transition_matrices(dt, omega[begin:-1], v[begin:-1], params.process_std)
+    Phi, Q = Phi[:, _ORDER][:, :, _ORDER], Q[:, _ORDER][:, :, _ORDER]
+    Phi_t = np.ascontiguousarray(Phi.transpose(0, 2, 1))
     P0 = initial_covariance(params, measurement_std)[_ORDER][:, _ORDER]
-    P = np.broadcast_to(P0, (u, 6, 6)).copy()
-    posterior = np.empty((u, intervals + 1, 6, 6))
-    posterior[:, 0] = P
-    if intervals:
-        Phi_agg, Q_agg = _compose(Phi, Q, ticks, period)
-        # The closing scan of these intervals lies past the end: their posterior is never read, and a
-        # positive definite Q keeps S invertible there under noise-free sensing (R = 0).
-        Q_agg[first[:, None] + period * np.arange(1, intervals + 1)[None, :] >= K] += np.eye(6)
-        Phi_agg_t = Phi_agg.transpose(0, 1, 3, 2)
-        R = measurement_std * measurement_std * np.eye(3)
-        for m in range(intervals):
-            P = Phi_agg[:, m] @ P @ Phi_agg_t[:, m] + Q_agg[:, m]
-            # P ← P − P Hᵀ S⁻¹ H P with H P = P[:3] (S symmetric).
-            P -= P[:, :, :3] @ np.linalg.solve(P[:, :3, :3] + R, P[:, :3, :])
-            posterior[:, m + 1] = P
-    # Each sample first + m·period + j (0 <= j < period) from the posterior of scan m, predicted j steps.
-    unique = np.full((K, u), np.nan)
-    columns = np.arange(u)
-    _write(unique, columns, first, period, 0, np.trace(posterior[:, :, :3, :3], axis1=2, axis2=3))
-    if intervals:
-        P = posterior[:, :intervals].copy()
-        for j in range(1, period):
-            step = Phi[ticks[:, :, j - 1]]
-            P = step @ P @ step.transpose(0, 1, 3, 2) + Q[ticks[:, :, j - 1]]
-            _write(unique, columns, first, period, j, np.trace(P[:, :, :3, :3], axis1=2, axis2=3))
-    bound[:, live] = unique[:, inverse]
+    R = measurement_std * measurement_std * np.eye(3)
+    # Per sample with a fix somewhere: the schedules that start there, and those updated there.
+    events: dict[int, tuple[list[int], list[int]]] = {}
+    samples, columns = np.nonzero(schedules)
+    for k, c in zip(samples.tolist(), columns.tolist(), strict=True):
+        events.setdefault(k, ([], []))[0 if k == first_fix[c] else 1].append(c)
+    P = np.broadcast_to(P0, (schedules.shape[1], 6, 6)).copy()
+    position = np.empty((K - begin, schedules.shape[1], 3, 3))
+    for k in range(begin, K):
+        if k > begin:
+            j = k - 1 - begin
+            P = Phi[j] @ P @ Phi_t[j] + Q[j]
+        event = events.get(k)
+        if event is not None:
+            started, updated = event
+            if started:
+                P[started] = P0  # schedules not started yet were predicted from P0 too: reset them
+            if updated:
+                # P ← P − C S⁻¹ Cᵀ with C = P Hᵀ = P[:, :3]; symmetrized, as the subtraction is not exactly.
+                C = P[updated, :, :3]
+                posterior = P[updated] - C @ np.linalg.solve(C[:, :3] + R, C.transpose(0, 2, 1))
+                P[updated] = 0.5 * (posterior + posterior.transpose(0, 2, 1))
+        position[k - begin] = P[:, :3, :3]
+    unique = np.trace(position, axis1=2, axis2=3)
+    unique[np.arange(K - begin)[:, None] < (first - begin)[None, :]] = np.nan
+    bound[begin:, live] = unique[:, inverse]
     return bound
+
+
+def position_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, starts: Sequence[int], period: int,
+                   params: TargetFilterParams, measurement_std: float) -> FloatArray:
+    """:func:`scheduled_bound` on the every-scan schedule: Defender i's fixes at sample ``starts[i]``
+    (negative or >= K: none) and every ``period`` samples after it — the bound of a Defender that loses
+    no scan, the reference a realized schedule's information loss is measured against."""
+    K = len(yaw_rate)
+    fixes = np.zeros((K, len(starts)), dtype=bool)
+    for i, start in enumerate(starts):
+        if 0 <= start < K:
+            fixes[start::period, i] = True
+    return scheduled_bound(dt, yaw_rate, speed, fixes, params, measurement_std)
 
 
 _ORDER = [0, 1, 5, 2, 3, 4]  # ξ's entries with the measured ones first
 
 
-def _compose(Phi: FloatArray, Q: FloatArray, ticks: NDArray[np.intp], steps: int) -> tuple[FloatArray, FloatArray]:
-    """Φ and Q of the ``steps`` steps of each scan interval composed: (d, m, 6, 6) each."""
-    d, m, _ = ticks.shape
-    total = np.broadcast_to(np.eye(6), (d, m, 6, 6)).copy()
-    total_q = np.zeros((d, m, 6, 6))
-    for j in range(steps):
-        step = Phi[ticks[:, :, j]]
-        total = step @ total
-        total_q = step @ total_q @ step.transpose(0, 1, 3, 2) + Q[ticks[:, :, j]]
-    return total, total_q
-
-
-def _write(bound: FloatArray, columns: NDArray[np.intp], first: NDArray[np.intp], period: int, j: int,
-           values: FloatArray) -> None:
-    """bound[first[d] + m·period + j, columns[d]] = values[d, m] wherever that sample exists."""
-    K = bound.shape[0]
-    samples = first[:, None] + period * np.arange(values.shape[1])[None, :] + j
-    keep = samples < K
-    bound[samples[keep], np.broadcast_to(columns[:, None], samples.shape)[keep]] = values[keep]
-
-
-def scan_period_ticks(scenario: Scenario, dt: float) -> int:
-    """Samples between two scans of one Defender: the world's rounding of 1 / (rate_hz dt) (sim.world)."""
-    return max(1, round(1.0 / (scenario.sensors.rate_hz * dt)))
-
-
-def _first_fixes(estimates: FloatArray, latency_ticks: int) -> list[int]:
-    """Per Defender: the sample of its filter's first fix (first finite estimate, less the delivery
-    latency: the fix is processed at its capture stamp); −1 if the filter never starts."""
-    finite = np.isfinite(estimates[..., 0])
-    found = np.asarray(finite.any(axis=0)).tolist()
-    first = np.argmax(finite, axis=0).tolist()
-    return [max(0, k - latency_ticks) if ok else -1 for k, ok in zip(first, found, strict=True)]
-
-
-def _first_scan_from(first: int, begin: int, period: int) -> int:
-    """The first fix at ``first`` relative to the truth's first sample ``begin``: a filter started before the
-    truth exists (on a spoofed report) counts from its first scan at or after ``begin``; −1 stays −1."""
-    if first < 0:
-        return -1
-    if first < begin:
-        first += -(-(begin - first) // period) * period
-    return first - begin
+def fix_schedule(t: FloatArray, stamps: Sequence[FloatArray]) -> NDArray[np.bool_]:
+    """(K, n) schedule of :func:`scheduled_bound` from n Defenders' fix capture stamps (s): True at the
+    sample of ``t`` (K,) (s, increasing, uniform) nearest each stamp, if within half a sample period
+    (stamps outside the log are dropped)."""
+    K = len(t)
+    fixes = np.zeros((K, len(stamps)), dtype=bool)
+    half = 0.5 * (float(t[1] - t[0]) if K > 1 else 0.01)
+    for i, defender_stamps in enumerate(stamps):
+        s = np.asarray(defender_stamps, dtype=float)
+        k = np.searchsorted(t, s - half)  # the first sample at or after s − half: the nearest, ties low
+        inside = k < K
+        k, s = k[inside], s[inside]
+        fixes[k[t[k] <= s + half], i] = True
+    return fixes
 
 
 def _intruder_motion(log: RunLog) -> tuple[FloatArray, FloatArray]:
@@ -283,22 +276,21 @@ def _phase_bound(log: RunLog, scenario: Scenario, rows: NDArray[np.bool_], targe
     """(bound MSE m², squared 3D error m², true speed m/s) of one target, (K, n), (K, n), (K,), over the
     samples from the truth's first to the last of ``rows`` (NaN elsewhere)."""
     sigma = float(scenario.sensors.noise_std)
-    period = scan_period_ticks(scenario, log.dt)
-    latency = round(scenario.sensors.latency_s / log.dt)
     if target == "ground":
         params, estimates, position = scenario.defender.target_ground, log.est_ground, log.ground_position
-        yaw_rate, speed = log.ground_yaw_rate, log.ground_speed
+        yaw_rate, speed, stamps = log.ground_yaw_rate, log.ground_speed, log.ground_fix_stamps
     else:
         params, estimates, position = scenario.defender.target_aerial, log.est_intruder, log.intruder_position
-        yaw_rate, speed = _intruder_motion(log)
+        (yaw_rate, speed), stamps = _intruder_motion(log), log.intruder_fix_stamps
     mse = np.full(rows.shape, np.nan)
-    # From the truth's first sample to the phase's last one (the bound is causal).
+    # From the truth's first sample to the phase's last one (the bound is causal); fixes before the truth
+    # exists (spoofed reports) carry no information about it.
     present = np.flatnonzero(np.isfinite(yaw_rate) & np.isfinite(speed))
     if present.size:
         begin = int(present[0])
         end = min(int(present[-1]), int(np.flatnonzero(rows.any(axis=1))[-1])) + 1
-        starts = [_first_scan_from(s, begin, period) for s in _first_fixes(estimates, latency)]
-        mse[begin:end] = position_bound(log.dt, yaw_rate[begin:end], speed[begin:end], starts, period, params, sigma)
+        fixes = fix_schedule(log.t, stamps)[begin:end]
+        mse[begin:end] = scheduled_bound(log.dt, yaw_rate[begin:end], speed[begin:end], fixes, params, sigma)
     error = estimates[..., :3] - world_to_odom(log.odom_from_world, position[:, None, :])
     return mse, np.einsum("kij,kij->ki", error, error), speed
 

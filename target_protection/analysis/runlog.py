@@ -72,6 +72,10 @@ class RunLog:
     est_intruder: FloatArray  # (K, n, 6)
     gaps: FloatArray  # (K, n, 2) estimated (d_ahead, d_behind), rad; NaN without an estimate
     radius: FloatArray  # (K, n) commanded encirclement radius, m; NaN outside encirclement
+    # Per Defender i: the capture stamps (s, increasing) of its scans that delivered a Target 1 (Target 2)
+    # point: the measurement schedule of the PCRB (analysis.pcrb).
+    ground_fix_stamps: list[FloatArray]
+    intruder_fix_stamps: list[FloatArray]
     transitions: list[dict[str, Any]] = field(default_factory=list)  # {t, defender, from, to, cause}
     outcome: str | None = None
     events: dict[str, float | None] = field(default_factory=dict)  # attack_start, intercept, ...
@@ -114,6 +118,8 @@ def allocate(scenario: str, seed: int, defenders: list[str], samples: int, dt: f
         est_intruder=nan(samples, n, 6),
         gaps=nan(samples, n, 2),
         radius=nan(samples, n),
+        ground_fix_stamps=[np.zeros(0) for _ in range(n)],
+        intruder_fix_stamps=[np.zeros(0) for _ in range(n)],
     )
 
 

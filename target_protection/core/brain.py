@@ -15,7 +15,8 @@ TAKEOFF                 climb in place to ẑ_g(Target 1) + h; from 0.15 m up, a
                         Target 1 while climbing (Defenders start unspaced)
 PHASE1 / PHASE2         adaptive encirclement of Target 1 / Target 2 (SPEC §5.1)
 TRANSITION              Olfati-Saber flocking toward Target 2 (``return``: toward Target 1)
-NEUTRALIZATION          encirclement of Target 2 with a radius shrinking to r_stop (SPEC §5.3)
+NEUTRALIZATION          encirclement of Target 2 with a radius shrinking to r_stop (SPEC §5.3), at
+                        ``collapse_rate``: at least shrink_rate, faster if the breach is near
 DONE                    hold the collapse: stay at r_stop around Target 2 (a Defender that merely
                         stopped would let a not-yet-intercepted attacker through)
 ======================  ==================================================================
@@ -33,12 +34,12 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from target_protection.core.encirclement import encircle
+from target_protection.core.encirclement import collapse_rate, encircle, time_to_breach
 from target_protection.core.flocking import Flocking
 from target_protection.core.liekf import TargetLIEKF, TargetMean, UpdateResult
 from target_protection.core.mission import MissionInputs, PhaseManager
 from target_protection.core.params import DefenderParams
-from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps, own_angular_rate
+from target_protection.core.phase_gaps import PhaseGapFilter, gap_centre, measure_gaps, own_angular_rate
 from target_protection.core.types import Command, Counters, Odometry, Phase, SensorScan, TargetEstimate, Vector
 from target_protection.core.validation import ParameterError
 
@@ -56,6 +57,13 @@ _ENCIRCLED = {Phase.TAKEOFF: "ground", Phase.PHASE1: "ground", Phase.PHASE2: "in
               Phase.NEUTRALIZATION: "intruder", Phase.DONE: "intruder"}
 _COLLAPSING = frozenset((Phase.NEUTRALIZATION, Phase.DONE))
 _SPACED = frozenset((Phase.TAKEOFF, Phase.PHASE1, Phase.PHASE2))  # the yaw keeps the neighbours in view
+
+
+def _velocity_xy(mean: TargetMean) -> tuple[float, float]:
+    """:attr:`TargetMean.velocity_xy` (m/s, ``odom``) as plain floats, without its array."""
+    if mean.stopped:
+        return 0.0, 0.0
+    return mean.speed * math.cos(mean.heading), mean.speed * math.sin(mean.heading)
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +101,7 @@ class DefenderBrain:
         self._reference_phase: float | None = None  # integrated waypoint phase of the encirclement, rad
         self._start_height: float | None = None  # m: own z at the first odometry sample (on the ground)
         self._collapse_radius: float | None = None
+        self._collapse_rate = 0.0  # m/s: the neutralization collapse's current rate
         self._last_command: Command | None = None
         self.last_ground_update: UpdateResult | None = None
         self._pending_jump: float | None = None  # stamp of an odometry sample refused as a time jump
@@ -176,8 +185,13 @@ class DefenderBrain:
             self.gap_filter.miss()  # unseen this scan, or alone on the circle once that persists
         elif centre_rel is not None:
             gap_params = self.params.phase_filter
+            # The target filter has just taken this scan: its position at the stamp sharpens the centre.
+            centre_filter = self.ground if encircled == "ground" else self.intruder
+            estimated = (centre_filter.mean().position - p
+                         if centre_filter.initialized and centre_filter.time == scan.stamp else None)
+            centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params)
             gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
-                                gap_params.radial_band)
+                                gap_params.radial_band, centre_std)
             if gaps is not None:
                 self.gap_filter.update(gaps)
         self.flocking.observe(scan.stamp, friendlies_rel)
@@ -360,6 +374,7 @@ class DefenderBrain:
                 start = min(start, math.hypot(own_position[0] - intruder.position[0],
                                               own_position[1] - intruder.position[1]))
             self._collapse_radius = max(start, self.params.neutralization.r_stop)
+            self._collapse_rate = 0.0
 
     def _hover_height(self, ground: TargetMean | None) -> float | None:
         if ground is None:
@@ -492,10 +507,18 @@ class DefenderBrain:
         height = enc.height_over_ground if around_ground else enc.height_over_intruder
         radius = None
         if phase in _COLLAPSING and self._collapse_radius is not None:
-            self._collapse_radius = max(
-                self.params.neutralization.r_stop,
-                self._collapse_radius - self.params.neutralization.shrink_rate * self.params.dt,
-            )
+            neutralization = self.params.neutralization
+            breach_time = math.inf
+            if neutralization.adaptive and ground is not None:
+                # This Defender's own estimates of both targets: its time to breach (s).
+                ix, iy, _ = centre.position.tolist()
+                gx, gy, _ = ground.position.tolist()
+                breach_time = time_to_breach((ix, iy), _velocity_xy(centre), (gx, gy), _velocity_xy(ground),
+                                             neutralization.breach_distance)
+            self._collapse_rate = collapse_rate(self._collapse_radius, breach_time, neutralization,
+                                                self._collapse_rate)
+            self._collapse_radius = max(neutralization.r_stop,
+                                        self._collapse_radius - self._collapse_rate * self.params.dt)
             radius = self._collapse_radius
         gaps = self.gap_filter.gaps if self.gap_filter.initialized and self.gap_filter.n_neighbours > 0 else None
         result = encircle(
@@ -511,6 +534,7 @@ class DefenderBrain:
             gap_guard=self.params.phase_filter.gap_guard,
             reference_phase=self._reference_phase,
             push=self.flocking.separation(enc.separation),  # scale (swarm-N): safety margin to neighbours
+            radius_floor=self.flocking.join_floor(own.position[:2], centre.position[:2], enc.join_clearance),
         )
         self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
         self._reference_phase = result.reference_phase
@@ -521,6 +545,6 @@ class DefenderBrain:
             dx, dy = own.position[0] - centre.position[0], own.position[1] - centre.position[1]
             distance = math.hypot(dx, dy)
             if distance > 1e-6:
-                inward = self.params.neutralization.shrink_rate / distance
+                inward = self._collapse_rate / distance
                 velocity = velocity - np.array([inward * dx, inward * dy, 0.0])
         return Command(t, result.position, velocity, yaw)

@@ -44,6 +44,17 @@ filter) the formation of 10 and of 30 Defenders breaks up between κ = 4 and 5 (
 formation error 3.5° → 14° at n = 10, 1.1° → 2.6° at n = 30): :func:`stable_kappa` with an effective
 lag of 0.08 s. κ = 1 s⁻¹ keeps a factor 4.5 below it, which the 1/d law needs: a gap at half its
 nominal size has four times the local gain (start-up). The paper's k_φ = 2.1 at n = 3 is κ = 0.48.
+
+Neutralization collapse (decision, SPEC §5.3). The SPEC's constant 0.25 m/s needs (r_min − capture radius)/s
+≈ 1.6 s from r_min = 0.5 m, plus the vehicle's lag (1.76 s from NEUTRALIZATION to interception, mean of paper
+seeds 1000–1099), while an attacker that Target 1 drives toward closes the 0.7 m between the red zone and the
+breach at up to ≈ 0.45 m/s: 1.55 s. :func:`collapse_rate` (``neutralization.adaptive``) keeps that rate as a
+floor and speeds up from this Defender's own time to breach (:func:`time_to_breach`), so that the collapse
+ends within ``breach_time_fraction`` of it. Nothing changes before NEUTRALIZATION. Evidence (seeds ≥ 1000):
+paper 1000–1099, 99 → 100 neutralized (seed 1026 breached), NEUTRALIZATION → interception 1.76 → 1.09 s, 0
+collisions both; a low (0.35 m), fast (0.25–0.30 m/s) attacker from 4 m, seeds 1000–1039: 39 → 40 of 40, the
+smallest margin at interception (Target 2's 3D distance to Target 1 minus 0.3 m) 0.005 → 0.33 m. A fraction
+of 0.7 left 0.25 m (first 15 of those seeds). Hence on by default; ``adaptive: false`` is the SPEC's constant rule.
 """
 
 from __future__ import annotations
@@ -53,7 +64,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from target_protection.core.params import EncirclementParams
+from target_protection.core.params import EncirclementParams, NeutralizationParams
 from target_protection.core.types import Vector
 
 TWO_PI = 2.0 * math.pi
@@ -130,7 +141,7 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
              gaps: tuple[float, float] | None, params: EncirclementParams, dt: float, height: float,
              radius: float | None = None, n_defenders: int | None = None,
              gap_guard: float = 0.05, reference_phase: float | None = None,
-             push: tuple[float, float] = (0.0, 0.0)) -> EncircleCommand:
+             push: tuple[float, float] = (0.0, 0.0), radius_floor: float = 0.0) -> EncircleCommand:
     """Next encirclement waypoint and feed-forward velocity (SPEC §5.1).
 
     own_position: (3,) m, own position in ``odom``. target_position: (3,) m, filtered target
@@ -141,7 +152,10 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
     reference_phase: rad, the previous command's ``reference_phase`` (None: none yet, e.g. at phase
     entry). push: (2,) m, horizontal offset added to the waypoint (the separation from too close
     neighbours, :meth:`~target_protection.core.flocking.Flocking.separation`); ignored with a ``radius``
-    override (the collapse brings the Defenders together on purpose).
+    override (the collapse brings the Defenders together on purpose). radius_floor: m, the placement radius
+    is at least this (:meth:`~target_protection.core.flocking.Flocking.join_floor`: a newcomer waits above
+    a Defender on the circle), raised by at most ``approach_limit`` per tick beyond the measured radius when
+    that is set; ignored with a ``radius`` override.
 
     * φ_i = atan2 of own minus target (horizontal).
     * Base phase φ_b = φ_i + clip(wrap(reference_phase − φ_i), ±phase_servo_limit), or φ_i without
@@ -197,6 +211,8 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         if params.approach_limit > 0.0:
             measured = math.hypot(ox - tx, oy - ty)
             placed = min(max(radius, measured - params.approach_limit), measured + params.approach_limit)
+            radius_floor = min(radius_floor, measured + params.approach_limit)
+        placed = max(placed, radius_floor)
         px, py = push
     tangential = omega * placed
     return EncircleCommand(
@@ -208,3 +224,58 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         phase=phase,
         reference_phase=(next_phase + math.pi) % TWO_PI - math.pi,
     )
+
+
+def time_to_breach(intruder: tuple[float, float], intruder_velocity: tuple[float, float],
+                   ground: tuple[float, float], ground_velocity: tuple[float, float],
+                   breach_distance: float) -> float:
+    """Estimated time (s) until Target 2 breaches Target 1, from one Defender's own estimates.
+
+    intruder, ground: horizontal positions (m) of Target 2 and Target 1; *_velocity: their horizontal
+    velocities (m/s); all in the Defender's ``odom`` frame. breach_distance: b, m.
+
+    T = (d − b) / c with d the horizontal distance and c = −ḋ = −(Δp · Δv)/d its closing speed at the
+    current velocities (Δ = Target 2 − Target 1): 0 once d ≤ b, inf while the two do not close in (c ≤ 0).
+    Horizontal, not 3D (decision): a breach in 3D needs d ≤ √(b² − Δz²) ≤ b, so this T is a lower bound
+    whatever the attacker's altitude does next (its evasive steps change Δz by 0.3 m within a second).
+    """
+    dx, dy = intruder[0] - ground[0], intruder[1] - ground[1]
+    distance = math.hypot(dx, dy)
+    remaining = distance - breach_distance
+    if remaining <= 0.0:
+        return 0.0
+    closing = -(dx * (intruder_velocity[0] - ground_velocity[0]) + dy * (intruder_velocity[1] - ground_velocity[1]))
+    if closing <= 0.0:  # c d, m²/s
+        return math.inf
+    return remaining * distance / closing
+
+
+def collapse_rate(radius: float, breach_time: float, params: NeutralizationParams, floor: float = 0.0) -> float:
+    """Rate (m/s) at which the neutralization radius shrinks now (SPEC §5.3).
+
+    radius: the current collapse radius, m. breach_time: :func:`time_to_breach`, s. floor: m/s, the
+    rate used so far in this collapse.
+
+    Constant (``params.adaptive`` False): ``shrink_rate``. Adaptive: fast enough to reach r_stop within
+    a share f = ``breach_time_fraction`` of the time to breach,
+
+        s = max(floor, shrink_rate, min(max_shrink_rate, (radius − r_stop) / (f T))).
+
+    The floor (the rate so far) makes the rate a ratchet. Without it the rule re-plans every tick to end
+    f T from *now*: (r − r_stop) ∝ T^{1/f}, which reaches r_stop only as T → 0, at the breach. With it, a
+    rate chosen at time 0 stays ahead of what the rule asks later, (r₀ − r_stop − s t)/(f (T₀ − t)) < s for
+    f < 1, so the collapse ends by f T₀ unless the attacker speeds up, which raises the rate again. The
+    margin 1 − f covers the vehicle's lag behind the commanded radius and the capture at a finite radius.
+    """
+    if not params.adaptive:
+        return params.shrink_rate
+    rate = max(floor, params.shrink_rate)
+    if breach_time == math.inf:
+        return rate
+    remaining = radius - params.r_stop
+    if remaining <= 0.0:
+        return rate
+    fraction_time = params.breach_time_fraction * breach_time
+    needed = params.max_shrink_rate if fraction_time <= 0.0 else min(params.max_shrink_rate,
+                                                                      remaining / fraction_time)
+    return max(rate, needed)

@@ -57,7 +57,13 @@ Decisions (ours, beyond the paper):
   the arrival radius until it is at its slot: the same runs had 0–2 events and a Phase-2 formation error
   of ~1° instead of 11–27°. The slots turn with the encirclement's nominal rate so that late arrivals meet
   the Defenders already there. :meth:`Flocking.separation` gives the encirclement a push away from
-  neighbours closer than a distance (a safety margin under the angle-only phase law).
+  neighbours closer than a distance (a safety margin under the angle-only phase law), and
+  :meth:`Flocking.join_floor` a radius a newcomer keeps above a Defender already on the circle beneath it
+  (``encirclement.join_clearance``): the rank slots and the ring drift apart while the ring fills (its
+  members spread over the free circle), so newcomers entered Phase 2 a median 0.34 m of arc from a ring
+  member (a quarter of them within 0.18 m), descended next to it at the approach speed and squeezed it
+  against its neighbour (swarm-100, tuning seeds 1000–1001: pairs down to 0.25 m in Phase 2; evaluation
+  seeds 0–19: 3 collision events).
 * **Association cost.** Beyond a few neighbours the scan-to-scan matching sweeps points sorted by x
   instead of building the k × k distance matrix (O(k log k): 100 Defenders 51 µs per scan instead of 300).
 
@@ -208,6 +214,7 @@ class Flocking:
         self._near_rows: list[tuple[float, float, float, float, bool]] = []
         self._near_reach2 = (math.sqrt(self.lattice.range_squared) + 2.0 * params.max_speed * MAX_SCAN_GAP_S) ** 2
         self._push: tuple[float, float, float] | None = None  # (distance, push x, push y) of the latest scan
+        self._floor: tuple[float, float] | None = None  # (clearance, floor radius) of the latest scan
         self.reset()
 
     def reset(self) -> None:
@@ -270,6 +277,7 @@ class Flocking:
             known[new] = True
         self._stamp = stamp
         self._push = None
+        self._floor = None
         self._positions = measured
         self._velocities = velocities
         self._known = known
@@ -296,6 +304,38 @@ class Flocking:
             x = y = 0.0
         self._push = (distance, x, y)
         return x, y
+
+    def join_floor(self, own_xy: Vector, centre_xy: Vector, clearance: float) -> float:
+        """Smallest distance (m) from ``centre_xy`` at which this Defender, moving along its own radial, stays
+        ``clearance`` (m, horizontal) from every latest-scan neighbour that is nearer the centre by more than
+        clearance/2; 0 if none constrains it, or for ``clearance`` ≤ 0.
+
+        own_xy, centre_xy: (2,) m in ``odom``. A neighbour j at radial coordinate a_j = ê·c_j (ê the own radial
+        unit vector, c_j its offset from the centre) and tangential offset τ_j = |ê × q_j| < clearance sets
+        the floor a_j + √(clearance² − τ_j²): the own radial leaves the disc of radius ``clearance`` around
+        it there. A newcomer thus waits above an occupied spot of the circle until the phase law has moved it
+        (or its neighbour) aside, instead of descending into the ring next to it. Neighbours at about the
+        own radius (ring-mates) are left to the phase law. Computed once per scan, at the centre of the
+        first call after it.
+        """
+        if clearance <= 0.0 or not self._positions.shape[0]:
+            return 0.0
+        cached = self._floor
+        if cached is not None and cached[0] == clearance:
+            return cached[1]
+        ox, oy = float(own_xy[0]) - float(centre_xy[0]), float(own_xy[1]) - float(centre_xy[1])
+        own = math.hypot(ox, oy)
+        floor = 0.0
+        if own > 1e-9:
+            ex, ey = ox / own, oy / own
+            # Columns: the radial offset a_j − ρ and the signed tangential offset, in one product.
+            along, across = (self._positions @ np.array([[ex, -ey], [ey, ex]])).T
+            room = clearance * clearance - across * across  # > 0 where τ_j < clearance
+            below = (along < -0.5 * clearance) & (room > 0.0)
+            if below.any():
+                floor = own + float(np.max(along[below] + np.sqrt(room[below])))
+        self._floor = (clearance, floor)
+        return floor
 
     def rim_goal(self, own_xy: Vector, centre_xy: Vector, radius: float) -> tuple[float, float]:
         """The γ-agent's goal on the circle of ``radius`` (m) around ``centre_xy``, away from seen neighbours.

@@ -26,16 +26,31 @@ Decisions beyond the paper (evidence: Monte Carlo on tuning seeds >= 1000, SPEC 
   first displacement, when the motion test below fires. This keeps the filter equivariant under a
   change of ``odom`` frame and avoids the v̂ ≥ 0 dead-lock of a heading off by more than 90° (v̂
   would be clamped at 0 and the heading never corrected).
-* ZUPT. Enter when v̂ < zupt_enter_speed after an update. While held: v̂ = 0 and decoupled (the
-  held model is a static point), ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std (the in-place
-  rotation rate, then held constant), position process noise scaled by zupt_position_noise_scale,
-  heading noise active. Leave when the newest fixes are displaced from the held position, or
-  their fitted velocity is significant (χ²(2) tests; see
-  :meth:`TargetLIEKF._leave_hold_if_moving`), restarting position, speed, yaw rate and, when
-  needed, heading from a line fitted to the recent fixes. A test on v̂ cannot see a restart (v̂
-  is clamped at every held update, and a target that turned in place drives off sideways or
-  backwards relative to θ̂). A tight pin (the SPEC's 0.01 rad/s)
-  is overconfident whenever the target turns in place or still turns while it stops.
+* ZUPT. Enter when v̂ < zupt_enter_speed after an update *and* the fixes of the last
+  zupt_entry_window_s fit no significant velocity (χ²(2) ZUPT_ENTRY_PROBABILITY; hysteresis: v̂
+  alone, σ_v ≈ 0.05 m/s, stopped a target still driving at 0.05–0.2 m/s, mostly right after a
+  hold exit, half of all entries on seeds >= 1000). While held: v̂ = 0 at entry, ω̂ re-anchored
+  at 0 with σ = zupt_yaw_rate_std (the in-place rotation rate), position process noise scaled by
+  zupt_position_noise_scale, heading noise active, and the *start hazard* modelled: v and ω keep
+  process noise (zupt_start_speed_std, zupt_start_yaw_rate_std) and v stays coupled to the
+  position (v̂ ≥ 0 estimated), so that a target driving off is followed, and honestly uncertain,
+  before the hold ends; the position gets zupt_lateral_std² (1 − e^{−2σ_θ²})/2 more noise on
+  both axes (with the heading uncertain a start goes sideways or backwards, which v̂ ≥ 0 cannot
+  follow, as often as forward; isotropic, so frame-invariant). A track whose heading was never
+  resolved has no forward direction: v stays decoupled and that noise off (it only delayed the
+  first exit, which the line fit detects). The held Jacobian is
+  taken at v̂ = 0: a stopped target's fixes carry no heading (linearized at the small v̂ of a
+  hold, the noise made σ_θ collapse: heading NEES 3 while held). Leave when v̂ is significant
+  (χ²(1) ZUPT_EXIT_SPEED_PROBABILITY, heading resolved), when the newest fixes are displaced
+  from the held position, or their fitted velocity is significant (χ²(2) tests; see
+  :meth:`TargetLIEKF._leave_hold_if_moving`), the last two restarting position, speed, yaw rate
+  and, when needed, heading from a line fitted to the recent fixes (a target that turned in
+  place drives off sideways or backwards relative to θ̂, which v̂ ≥ 0 cannot follow). A tight
+  pin (the SPEC's 0.01 rad/s) is overconfident whenever the target turns in place or still
+  turns while it stops. Before the start hazard (v decoupled and ω constant while held), a
+  start was invisible to the covariance until the exit (~0.6 s): 8 % of PHASE1 updates at NEES
+  ≈ 32, 39 % of all NEES; per-instant NEES in band 0.49 → 0.80 with the retuned Q (standalone
+  Monte Carlo of the SPEC §7 target, 50 runs, seeds 1000–1049).
 * Robust restart. The hold's fixes include gated ones (a target that drives off is what the held
   model rejects), so outliers and spoofed reports are among them: the line is fitted robustly
   (consensus over pairs of fixes, then least squares on the consistent ones, :func:`_line_fit`),
@@ -186,7 +201,7 @@ def discretize(dt: float, omega: float, speed: float, q: Vector, coupled: bool =
     """Φ = exp(A dt) and Q_d = ∫₀^dt exp(Aτ) diag(q) exp(Aτ)ᵀ dτ for the Jacobian A at (ω̂, v̂), in closed form.
 
     dt s, ω̂ rad/s, v̂ m/s, q (6,) continuous spectral densities (units in the module docstring);
-    ``coupled`` False drops A's v column (a held target: v fixed at 0, not estimated). With
+    ``coupled`` False drops A's v column (a held track without a heading: no forward direction for v). With
     θ = ω̂ dt, every entry is dt^k g(θ) for a few functions g (integrals of products of sin, cos and
     polynomials in τ), evaluated by closed forms or, for |θ| < 2 where those cancel, by their Taylor
     series: exact to rounding for any dt, no matrix exponential. Returns new (6, 6) arrays.
@@ -306,14 +321,18 @@ class TargetLIEKF:
         self._q_moving = q
         q_held = q.copy()
         q_held[0:2] *= params.zupt_position_noise_scale
-        q_held[3] = 0.0  # the in-place yaw rate of a stop is constant (re-anchored at the stop)
-        q_held[4] = 0.0  # v is held at 0 and decoupled
+        q_held[3] = params.zupt_start_yaw_rate_std**2  # the start hazard (TargetFilterParams)
+        q_held[4] = params.zupt_start_speed_std**2
         self._q_held = q_held
+        self._q_held_now = q_held.copy()  # with the lateral start noise of the current hold (_materialize)
+        self._q_lateral = params.zupt_lateral_std**2
+        self._entry_chi2 = float(chi2.ppf(ZUPT_ENTRY_PROBABILITY, 2))
+        self._exit_speed_chi2 = float(chi2.ppf(ZUPT_EXIT_SPEED_PROBABILITY, 1))
         self._P0 = np.square(np.asarray(params.initial_std, dtype=float))
         self.counters = Counters()
-        # Φ and Q_d depend only on (dt, ω̂, v̂, held): computed once per update interval.
+        # Φ and Q_d depend only on (dt, ω̂, v̂, held noise): computed once per update interval.
         self._cache: dict[float, tuple[Vector, Vector]] = {}
-        self._cache_key: tuple[float, float, bool] | None = None
+        self._cache_key: tuple[float, float, float, bool] | None = None
         self._tmp = np.empty((6, 6))
         self._tmp69 = np.empty((6, 9))
         self._joseph_block = np.zeros((9, 9))  # blockdiag(P, R) of the Joseph update
@@ -346,7 +365,7 @@ class TargetLIEKF:
         self._stopped = True
         self._resolved = False
         self._rejections = 0
-        self._hold_fixes: tuple[_Fix, ...] = ()
+        self._hold_fixes: tuple[_Fix, ...] = ()  # the recent fixes (a hold's own since its entry): motion tests
         self._lost_fixes: tuple[_Fix3, ...] = ()  # the gated fixes since the last accepted one (newest last)
         self._history: list[_Entry] = []
         self._base: _Snapshot | None = None
@@ -498,18 +517,29 @@ class TargetLIEKF:
             self._P[...] = self._P_post
             self._P_time = self._time
             return
-        omega, speed, held = self._omega, self._speed, self._stopped
-        key = (omega, speed, held)
+        omega, speed = self._omega, self._speed
+        # Held: A at v̂ = 0 (fixes of a stopped target carry no heading), v decoupled while there is no
+        # heading, and the start noise off the heading, which grows with the heading variance last
+        # written (-1 marks the moving model).
+        resolved = self._resolved
+        lateral = -1.0
+        if self._stopped:
+            lateral = 0.5 * (1.0 - math.exp(-2.0 * self._P_post[2, 2])) if resolved else 0.0
+        key = (omega, speed, lateral, resolved)
         if key != self._cache_key:
             self._cache.clear()
             self._cache_key = key
+            if lateral >= 0.0:
+                self._q_held_now = self._q_held.copy()
+                self._q_held_now[0:2] += self._q_lateral * lateral
         # Keyed on the exact interval: reusing Φ, Q_d for a merely close one would make the result
         # depend on which intervals were computed before (on who read the covariance when).
         cached = self._cache.get(dt)
         if cached is None:
             if len(self._cache) >= 4:  # odd intervals (late measurements, irregular reads): keep it small
                 self._cache.clear()
-            cached = discretize(dt, omega, speed, self._q_held if held else self._q_moving, coupled=not held)
+            cached = (discretize(dt, omega, 0.0, self._q_held_now, coupled=resolved) if lateral >= 0.0
+                      else discretize(dt, omega, speed, self._q_moving))
             self._cache[dt] = cached
         Phi, Qd = cached
         P = self._P
@@ -563,11 +593,11 @@ class TargetLIEKF:
     def _measure(self, point: _Point, cov: _Cov) -> UpdateResult:
         """The body of :meth:`_correct`."""
         self._materialize()
+        # Every fix counts for the motion tests, gated ones included: a target that drives off is
+        # exactly what the held model rejects.
+        fix = (self._time, point[0], point[1], 0.5 * (cov[0] + cov[3]))
+        self._hold_fixes = (*self._hold_fixes[1 - ZUPT_FIXES_KEPT:], fix)
         if self._stopped:
-            # Every fix of a hold counts for the motion test, gated ones included: a target that
-            # drives off is exactly what the held model rejects.
-            fix = (self._time, point[0], point[1], 0.5 * (cov[0] + cov[3]))
-            self._hold_fixes = (*self._hold_fixes[1 - ZUPT_FIXES_KEPT:], fix)
             self._leave_hold_if_moving()
         c, s = math.cos(self._theta), math.sin(self._theta)
         ex, ey = point[0] - self._x, point[1] - self._y
@@ -628,13 +658,22 @@ class TargetLIEKF:
         np.add(P, P.T, out=tmp)
         np.multiply(tmp, 0.5, out=P)
         self._apply(delta)
+        speed = self._speed = max(self._speed, 0.0)  # forward-only vehicle
         if self._stopped:
-            self._speed = 0.0
-        else:
-            self._speed = max(self._speed, 0.0)  # forward-only vehicle
-            if self._params.zupt_enabled and self._speed < self._params.zupt_enter_speed:
-                self._enter_hold()
+            if self._resolved and speed * speed > self._exit_speed_chi2 * P[4, 4]:
+                self._stopped = False  # driving off along the heading: the state already follows it
+        elif self._params.zupt_enabled and speed < self._params.zupt_enter_speed and self._stationary():
+            self._enter_hold()
         return UpdateResult(True, nis, None, False)
+
+    def _stationary(self) -> bool:
+        """No significant velocity in a robust line fit to the fixes of the last zupt_entry_window_s
+        (χ²(2) ZUPT_ENTRY_PROBABILITY); True without a fit (too few consistent fixes: v̂ decides)."""
+        fit = _line_fit(self._hold_fixes, self._time - self._params.zupt_entry_window_s, self._params.max_speed)
+        if fit is None:
+            return True
+        ux, uy, var_u = fit[0], fit[1], fit[2]
+        return ux * ux + uy * uy <= self._entry_chi2 * var_u
 
     def _apply(self, delta: list[float]) -> None:
         """X̂ ← X̂ exp(δ_{0:3}^); ω̂, v̂, ẑ_g additive."""
@@ -650,18 +689,16 @@ class TargetLIEKF:
     # ---------------------------------------------------------------------------------- ZUPT
 
     def _enter_hold(self) -> None:
-        """Stopped: v̂ = 0 and decoupled; ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std.
+        """Stopped: v̂ = 0; ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std.
 
         The re-anchoring is a zero pseudo-measurement of the stop's yaw rate, a new variable (the
-        driving yaw rate ends with the stop), so it informs no other state; it is then held
-        constant (an in-place rotation keeps its rate), while heading noise stays active.
+        driving yaw rate ends with the stop), so it informs no other state. v keeps its variance
+        and correlations (v̂ < zupt_enter_speed ≪ σ_v: setting it to 0 is a shift within its noise).
         """
         self._stopped = True
         self._speed = self._omega = 0.0
         pin = self._params.zupt_yaw_rate_std
-        P = self._P
-        _isolate(P, 3, pin * pin)
-        _isolate(P, 4, P[4, 4])
+        _isolate(self._P, 3, pin * pin)
         self._hold_fixes = ()
 
     def _leave_hold_if_moving(self) -> None:
@@ -730,8 +767,7 @@ class TargetLIEKF:
             P[i, :] = 0.0
             P[:, i] = 0.0
         P[0, 0] = P[1, 1] = var_c
-        self._stopped = False
-        self._hold_fixes = ()
+        self._stopped = False  # the fixes are kept: the entry test needs the recent ones
 
 
 # ZUPT motion test and restart (chosen from Monte Carlo evidence on seeds >= 1000, SPEC §7 profile).
@@ -745,6 +781,8 @@ ZUPT_FIT_WINDOW_S = 0.5
 ZUPT_FIT_LONG_WINDOW_S = 0.8
 ZUPT_FIT_MIN_FIXES = 4  # consistent fixes a line needs (then one outlier among them stands out)
 ZUPT_EXIT_VELOCITY_PROBABILITY = 0.999  # χ²(2) quantile of the fitted velocity (13.8)
+ZUPT_EXIT_SPEED_PROBABILITY = 0.99  # χ²(1) quantile of a held v̂ (6.63) that ends the hold
+ZUPT_ENTRY_PROBABILITY = 0.95  # χ²(2) quantile the entry window's fitted velocity must stay under (5.99)
 ZUPT_FIXES_KEPT = 12  # fixes of a hold remembered (>= the fit window at 10 Hz, with room for faster sensors)
 # A fix is inconsistent with a line when its squared 2D residual exceeds this many times its per-axis
 # variance (over its share 1 − h of the noise for a fitted line): about 4σ per axis.

@@ -31,10 +31,12 @@ class TargetFilterParams:
     measurement_std: raw relative measurement noise per axis, m (body frame of the Defender).
     """
 
-    # Tuned with NEES/NIS on seeds >= 1000 (test_liekf): ω's density covers the teleop yaw-rate steps
-    # (~1.7 rad²/s² every ~2.5 s ≈ 0.8 rad/s/√s as white noise); z_g is flat ground with a fixed marker.
+    # Tuned with per-instant NEES/NIS on seeds >= 1000 (liekf.py): ω's and v's densities cover the teleop
+    # command steps while driving (ω: ~1.7 rad²/s² every ~2.5 s ≈ 0.8 rad/s/√s as white noise; 0.9 before,
+    # 0.6 now: with stops and starts modelled by the hold, 0.9 and v's 0.1 left steady driving at NEES ≈ 3.7);
+    # z_g is flat ground with a fixed marker.
     initial_std: tuple[float, ...] = (0.05, 0.05, math.pi, 0.5, 0.2, 0.05)
-    process_std: tuple[float, ...] = (0.015, 0.015, 0.1, 0.9, 0.1, 1e-4)
+    process_std: tuple[float, ...] = (0.015, 0.015, 0.1, 0.6, 0.07, 1e-4)
     measurement_std: float = 0.02
     gate_probability: float = 0.999  # χ²(3) quantile for NIS gating; 1.0 disables gating
     # Consecutive gated updates before re-initialization, which then also needs reinit_consistent_fixes of
@@ -54,6 +56,16 @@ class TargetFilterParams:
     # rad/s: ω re-anchored at 0 with this σ while stopped: the RMS in-place yaw rate of SPEC §7 stops
     # (half of them turn at U(−0.8, 0.8)); a tighter pin makes heading overconfident (NEES ≫ 6).
     zupt_yaw_rate_std: float = 0.33
+    # While stopped, the target may start at any time (SPEC §7: a stop lasts U(1, 4) s, then 4 in 5 commands
+    # drive): densities of that start hazard λ E[command²], λ ≈ 0.32 /s of starts. v (m/s/√s; λ E[v_c²] ≈
+    # 0.016 m²/s³ → 0.13, tuned 0.15) and ω (rad/s/√s; λ E[ω_c²] ≈ 0.27 rad²/s³ → 0.52) stay estimated;
+    # the position (m/√s, both axes) gets zupt_lateral_std² (1 − e^{−2σ_θ²})/2 more per s: where the heading is
+    # uncertain a start goes sideways or backwards as often as forward (0.03 tuned; q_v D²/3 ≈ 0.04 for the
+    # ~0.5 s the line-fit exit takes to see such a start).
+    zupt_start_speed_std: float = 0.15
+    zupt_start_yaw_rate_std: float = 0.5
+    zupt_lateral_std: float = 0.03
+    zupt_entry_window_s: float = 1.0  # s: recent fixes whose fitted velocity must be insignificant to stop
 
     def validate(self) -> None:
         require_all_positive("initial_std", self.initial_std, 6)
@@ -72,6 +84,10 @@ class TargetFilterParams:
         require_non_negative("zupt_enter_speed", self.zupt_enter_speed)
         require_range("zupt_position_noise_scale", self.zupt_position_noise_scale, 0.0, 1.0)
         require_positive("zupt_yaw_rate_std", self.zupt_yaw_rate_std)
+        require_non_negative("zupt_start_speed_std", self.zupt_start_speed_std)
+        require_non_negative("zupt_start_yaw_rate_std", self.zupt_start_yaw_rate_std)
+        require_non_negative("zupt_lateral_std", self.zupt_lateral_std)
+        require_non_negative("zupt_entry_window_s", self.zupt_entry_window_s)
 
 
 def _aerial_filter() -> TargetFilterParams:
@@ -108,10 +124,14 @@ class PhaseFilterParams:
 
     initial_std: float = 0.5  # rad, of each gap at the first measurement
     process_std: float = 0.15  # rad/√s: white gap-rate noise per gap (residual own-rate error)
-    rate_std: float = 0.25  # rad/s: stationary σ of a neighbour's rate deviation from nominal
+    rate_std: float = 0.15  # rad/s: stationary σ of a neighbour's rate deviation from nominal
     rate_time_constant: float = 0.5  # s: correlation time of that deviation
     offset_drift_std: float = 0.03  # rad/s/√s: random walk of the neighbours' common rate offset
     measurement_std: float = 0.02  # m per axis, raw relative measurements (builds R from geometry)
+    # The centre the gaps are measured about: this weight on the scan's raw target vector, the rest on the
+    # target filter's position at the scan's stamp (1.0: raw only, as SPEC §4 writes; phase_gaps.gap_centre)
+    raw_centre_weight: float = 0.35
+    estimate_std: float = 0.019  # m per axis: the target filter's position error as the gap measurement sees it
     min_radius: float = 0.05  # m: scans with a Defender closer than this to the target give no gap update
     gap_guard: float = 0.05  # rad: gaps are kept in [gap_guard, 2π − gap_guard]
     radial_band: float = 0.0  # m: if > 0, neighbours are the friendlies within this of the own radius (measure_gaps)
@@ -126,6 +146,8 @@ class PhaseFilterParams:
         require_range("rate_time_constant", self.rate_time_constant, 1e-3, 1e3)
         require_positive("offset_drift_std", self.offset_drift_std)
         require_positive("measurement_std", self.measurement_std)
+        require_range("raw_centre_weight", self.raw_centre_weight, 0.0, 1.0)
+        require_positive("estimate_std", self.estimate_std)
         require_positive("min_radius", self.min_radius)
         require_range("gap_guard", self.gap_guard, 1e-6, 0.5)
         require_non_negative("radial_band", self.radial_band)
@@ -150,6 +172,9 @@ class EncirclementParams:
     # m: the waypoint is pushed away from every seen Defender closer than this (horizontally) by the shortfall,
     # a safety margin under the phase law, which sees only angles (0 = off)
     separation: float = 0.0
+    # m: while joining the circle from outside, the placement radius keeps this far from every seen Defender
+    # nearer the target (radially inside by > half of it), so a newcomer waits above an occupied spot (0 = off)
+    join_clearance: float = 0.0
     height_over_ground: float = 0.5  # h above ẑ_g of Target 1
     height_over_intruder: float = 0.0  # h above Target 2's estimated altitude
 
@@ -165,6 +190,7 @@ class EncirclementParams:
         require_range("phase_servo_limit", self.phase_servo_limit, 0.0, math.pi)
         require_non_negative("approach_limit", self.approach_limit)
         require_non_negative("separation", self.separation)
+        require_non_negative("join_clearance", self.join_clearance)
         if self.omega_min > self.omega_max:
             raise ParameterError("omega_min", "must be <= omega_max")
         require_non_negative("height_over_ground", self.height_over_ground)
@@ -225,14 +251,25 @@ class FlockingParams:
 
 @dataclass(frozen=True)
 class NeutralizationParams:
-    """Collapse onto Target 2 (SPEC §5.3)."""
+    """Collapse onto Target 2 (SPEC §5.3). The rate: :func:`~target_protection.core.encirclement.collapse_rate`."""
 
-    shrink_rate: float = 0.25  # m/s
+    shrink_rate: float = 0.25  # m/s: the constant collapse rate (SPEC), and the adaptive rate's floor
     r_stop: float = 0.02  # m: DONE when the commanded radius reaches this
+    adaptive: bool = True  # False: the SPEC's constant rate only; True: also fast enough for the time to breach
+    breach_distance: float = 0.3  # m: how near Target 1 Target 2 must come to breach it (the threat model)
+    breach_time_fraction: float = 0.5  # adaptive: finish the collapse within this share of the time to breach
+    max_shrink_rate: float = 0.6  # m/s: adaptive rate ceiling (speed left beside tracking Target 2 and orbiting)
 
     def validate(self) -> None:
         require_positive("shrink_rate", self.shrink_rate)
         require_positive("r_stop", self.r_stop)
+        require_bool("adaptive", self.adaptive)
+        require_non_negative("breach_distance", self.breach_distance)
+        require_range("breach_time_fraction", self.breach_time_fraction, 1e-3, 1.0)
+        require_positive("max_shrink_rate", self.max_shrink_rate)
+        if self.adaptive and self.max_shrink_rate < self.shrink_rate:
+            raise ParameterError("max_shrink_rate", f"must be >= shrink_rate ({self.shrink_rate}) when adaptive, "
+                                 f"got {self.max_shrink_rate}")
 
 
 @dataclass(frozen=True)

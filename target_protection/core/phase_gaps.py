@@ -27,6 +27,19 @@ Decisions (beyond the paper):
   δd_behind = −g_j·δf_j + (g_j − g_i)·δt, δt the shared target-vector noise. Hence
   var = σ²(1/r_k² + |g_i − g_k|²) → σ²(3 − 2 cos d)/r² on a circle, and the two gaps correlate
   through δt (−0.375 at n = 3).
+* **Centre (decision; SPEC §4 measures about the raw target vector).** Three quarters of a raw gap's
+  variance is the target vector's (σ²·2(1 − cos d)/r² of σ²(3 − 2 cos d)/r²), and the target filter
+  knows the target better than one scan does, but its error is correlated over ~0.3 s and, horizontally,
+  still ~15 mm per axis (Phase 1): gaps about it alone are no better in Phase 1 (its error alone gives
+  ≈ 3.0° of d_ahead error, checked on seeds 1000–1001), though better in Phase 2. :func:`gap_centre`
+  measures about a blend, weight ``raw_centre_weight`` α on the raw vector and 1 − α on the filter's
+  position at the scan's stamp (the filter has just taken the scan; a delayed scan, for which it is no
+  longer at that stamp, uses the raw vector alone), with variance α²σ² + (1 − α)²``estimate_std``² in R
+  (the two errors taken independent; ``estimate_std`` is an effective σ, tuned with α). The own phase
+  of the controller is about the filtered target too (SPEC §2). Replayed on seeds 1000–1003 (gaps
+  against the truth, the recorded closed-loop inputs): α = 1 (raw), 0 (filter only), 0.5, 0.35 gave
+  Phase 1 3.45°, 3.38°, 3.30°, 3.28° and Phase 2 3.25°, 2.86°, 3.06°, 2.99°. Closed loop with
+  α = 0.35 and ``rate_std`` 0.15 (seeds 1000–1019): Phase 1 3.31° → 3.13°, Phase 2 3.25° → 2.95°.
 * **Prediction with carried rates** (SPEC §4 allows "carry gap rates in the state"):
   ḋ_ahead = ω_k − ω_i = ω_d + c + β_k − ω_i and ḋ_behind = ω_i − ω_j = ω_i − ω_d − c − β_j, with
   ω_i the Defender's *measured* own rate about the target (odometry velocity against the target
@@ -45,8 +58,16 @@ Decisions (beyond the paper):
   Tuned by replaying recorded closed-loop runs (seeds 1000–1009; a random walk for β instead of
   the Markov model was 0.2° worse in Phase 1, the tuning is flat within ±0.05° around the
   defaults) and checked in closed loop: d_ahead RMSE over seeds 1000–1039, Phase 1 4.64° → 3.30°,
-  Phase 2 4.69° → 3.15°. What remains is mostly the formation's own wobble after the target starts
-  or turns (neighbour rates off nominal by ±0.5 rad/s for ~0.5 s); the measurement alone is 4.6°.
+  Phase 2 4.69° → 3.15°. Re-tuned in session 3 (replays of seeds 1000–1003, then closed loop):
+  ``rate_std`` 0.25 → 0.15 rad/s (Phase 1 −0.08°; smaller process noise throughout was worse). What
+  remains is steady, not transient (the error is flat over the time since phase entry, and yaw
+  control has no part in it: the measurement is rotation-invariant under all-round view): the
+  neighbours' rates wander off nominal by ≈ 0.2 rad/s RMS, correlated over only ≈ 0.25 s, mostly
+  because every Defender feeds its own target-velocity error forward (nominal rates of two
+  Defenders differ by ≈ 0.1 rad/s RMS), and the own measured rate is off the true one by ≈ 0.1
+  rad/s for the same reason. The rate states cannot follow that from 10 Hz gaps (their estimate
+  leaves the rate error as it is); replayed with the true gap rate instead, d_ahead RMSE would be
+  1.6° (Phase 1), so the filter is rate-limited, not noise-limited.
 * **One neighbour** (one friendly seen, or n = 2): d_behind ≡ 2π − d_ahead and β_j ≡ β_k (the
   leader is the follower). The filter then runs on (d_ahead, β_k, c) alone (1-D updates with
   H = [1, 0, 0, 0, 0]) and keeps the other entries and the covariance exactly dependent.
@@ -126,12 +147,14 @@ def _wrap_pi(angle: float) -> float:
 
 
 def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: float,
-                 min_radius: float, radial_band: float = 0.0) -> GapMeasurement | None:
+                 min_radius: float, radial_band: float = 0.0, target_std: float | None = None) -> GapMeasurement | None:
     """Gaps to the leader and the follower from one scan (SPEC §4).
 
     target_rel: (3,) m, R m_it (the target relative to the ego, odom orientation).
     friendlies_rel: (k, 3) m, R m_if of every friendly seen, unlabelled, any order.
     measurement_std: σ of each raw relative measurement per axis, m. min_radius: m.
+    target_std: σ per axis of ``target_rel``, m, if it is not a raw measurement (:func:`gap_centre`);
+    None: ``measurement_std``.
     radial_band: m; if > 0, only friendlies whose horizontal distance from the target is within this of
     the ego's count as neighbours (a large swarm: Defenders still flying round outside the circle to
     their places are not on it yet, and projecting them onto it would crowd the gaps of those that are).
@@ -196,16 +219,34 @@ def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: fl
     if min(ri2, rk2, rj2) < min_radius * min_radius or a_k <= 0.0 or a_j >= TWO_PI:
         return None
     var = measurement_std * measurement_std
+    var_t = var if target_std is None else target_std * target_std
     # Angle gradients g = perp(v)/|v|² of the ego (i), leader (k) and follower (j) radial vectors.
     gix, giy = -iy / ri2, ix / ri2
     dkx, dky = gix + ky / rk2, giy - kx / rk2  # g_i − g_k
-    var_ahead = var * (1.0 / rk2 + dkx * dkx + dky * dky)
+    var_ahead = var / rk2 + var_t * (dkx * dkx + dky * dky)
     if count == 1:
         return GapMeasurement((a_k, TWO_PI - a_k), (var_ahead, -var_ahead, var_ahead), 1)
     djx, djy = -jy / rj2 - gix, jx / rj2 - giy  # g_j − g_i
-    var_behind = var * (1.0 / rj2 + djx * djx + djy * djy)
-    cov = var * (dkx * djx + dky * djy)
+    var_behind = var / rj2 + var_t * (djx * djx + djy * djy)
+    cov = var_t * (dkx * djx + dky * djy)
     return GapMeasurement((a_k, TWO_PI - a_j), (var_ahead, cov, var_behind), count)
+
+
+def gap_centre(measured_rel: Vector, estimated_rel: Vector | None,
+               params: PhaseFilterParams) -> tuple[Vector, float]:
+    """The centre one scan's gaps are measured about, relative to the ego (m, odom orientation), and its
+    σ per axis (m), for :func:`measure_gaps`'s ``target_rel`` and ``target_std`` (module doc, *Centre*).
+
+    measured_rel: (3,) m, the scan's R m_it. estimated_rel: (3,) m, the target filter's position at the
+    scan's stamp minus the own position there, or None (no estimate at that stamp): then the raw vector
+    alone. With α = ``raw_centre_weight``: α m + (1 − α) ê, variance α²σ² + (1 − α)² ``estimate_std``².
+    """
+    alpha = params.raw_centre_weight
+    if estimated_rel is None or alpha >= 1.0:
+        return measured_rel, params.measurement_std
+    beta = 1.0 - alpha
+    std = math.hypot(alpha * params.measurement_std, beta * params.estimate_std)
+    return alpha * measured_rel + beta * estimated_rel, std
 
 
 def own_angular_rate(own: Odometry, centre: TargetEstimate | TargetMean | None, fallback: float,

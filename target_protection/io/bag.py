@@ -1117,6 +1117,13 @@ def _new_log(bag: _Bag, truth: _Truth) -> RunLog:
     log.odom_from_world = truth.odom_from_world
     log.events = truth.events
     log.outcome = truth.outcome
+    # The PCRB's schedule: a sensing message is a scan that delivered that target's point, at its capture stamp.
+    sensing = ((tp.SENSING_TARGET_GROUND, log.ground_fix_stamps), (tp.SENSING_INTRUDER, log.intruder_fix_stamps))
+    for topic, fixes in sensing:
+        for i, ns in enumerate(bag.defenders):
+            found = bag.columns(topic, ns)
+            if found is not None:
+                fixes[i] = np.unique(found[0]) / 1e9
     return log
 
 
@@ -1152,7 +1159,7 @@ def _transitions(bag: _Bag) -> list[dict[str, Any]]:
 
 
 _READ_LOG_TOPICS = {tp.ESTIMATE_TARGET_GROUND, tp.ESTIMATE_INTRUDER, tp.ESTIMATE_PHASE_GAPS, tp.MISSION_PHASE,
-                    tp.MISSION_TRANSITION}
+                    tp.MISSION_TRANSITION, tp.SENSING_TARGET_GROUND, tp.SENSING_INTRUDER}
 
 
 def read_log(path: str | Path, *, max_age_s: float = 0.1) -> RunLog:
@@ -1162,8 +1169,9 @@ def read_log(path: str | Path, *, max_age_s: float = 0.1) -> RunLog:
     ``max_age_s`` old); phases the latest ``mission/phase`` received (the receive clock is mapped to
     the stamps' by the median receive − stamp offset of the truth, 0 for our bags; a ``ros2 bag
     record`` without sim time receives on the wall clock); transitions, events and the outcome from
-    their topics. Not in a bag, so left empty: the commanded radius (NaN), filter
-    consistency (NIS needs the filter's innovation), rejected-input counters, wall time.
+    their topics; the fix stamps from the sensing topics' header stamps. Not in a bag, so left empty:
+    the commanded radius (NaN), filter consistency (NIS needs the filter's innovation), rejected-input
+    counters, wall time.
     """
     bag = _open_bag(path, lambda topic: topic.direction is tp.Direction.TRUTH or topic in _READ_LOG_TOPICS)
     max_age_ns = to_nanoseconds(max_age_s)

@@ -1,7 +1,8 @@
 """Headless run: the simulated world and one independent :class:`DefenderBrain` per Defender.
 
 Each brain gets only what its ROS node would get: its own odometry every tick and its own sensor
-scans when they are delivered. The runner records ground truth and every brain's telemetry into a
+scans when they are delivered. The runner records ground truth, every brain's telemetry and the capture
+stamps of the scans that delivered each target to each Defender into a
 :class:`~target_protection.analysis.runlog.RunLog`, and optionally times each Defender's tick.
 """
 
@@ -44,6 +45,7 @@ def run(
     log = allocate(scenario.name, seed, world.defender_names, samples, world.dt)
     index = {name: i for i, name in enumerate(world.defender_names)}
     consistency: list[tuple[float, int, float, float]] = []
+    fixes: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in world.defender_names}
     step_ns: list[int] = []
     clock = time.perf_counter_ns
     wall_start = time.perf_counter()
@@ -63,6 +65,12 @@ def run(
             command = brain.step(t)
             if time_steps:
                 step_ns.append(clock() - started)
+            ground_fixes, intruder_fixes = fixes[name]
+            for scan in world.scans(name):  # outside the timed tick
+                if scan.target_ground is not None:
+                    ground_fixes.append(scan.stamp)
+                if scan.intruder is not None:
+                    intruder_fixes.append(scan.stamp)
             if command is not None:
                 commands[name] = command
             if updated and brain.phase is Phase.PHASE1:
@@ -84,6 +92,9 @@ def run(
         for transition in brain.mission.transitions
     ]
     log.consistency = np.array(consistency, dtype=float).reshape(-1, 4)
+    # Delivery order is capture order but for latency jitter.
+    log.ground_fix_stamps = [np.sort(np.array(fixes[name][0])) for name in world.defender_names]
+    log.intruder_fix_stamps = [np.sort(np.array(fixes[name][1])) for name in world.defender_names]
     log.counters = {name: brain.rejections() for name, brain in brains.items()}
     return RunResult(log, step_ns)
 

@@ -99,7 +99,10 @@ class ScalingParams:
     """
 
     enabled: bool = False
-    spacing_m: float = 0.5  # d_min: neighbour distance at equal gaps on the r_min circle
+    spacing_m: float = 0.5  # d_min: the least neighbour distance the rule is to keep
+    # m added to d_min when sizing the circle (equal gaps d_min + margin apart), for the formation's spread
+    # of gaps about equal (SPEC §5.1 asks r_min ≥ d_min / (2 sin(π/n)), the bound at margin 0)
+    spacing_margin_m: float = 0.0
     kappa: float = 1.0  # 1/s: k_phi = kappa (2π/n)² (stable_kappa: 4.6 with the 0.08 s effective lag)
     threat_speed_m_s: float = 0.3  # fastest attacker the zones are sized for (SPEC §7: U(0.15, 0.30))
     transit_speed_m_s: float = 0.8  # Defenders' mean speed on the flight to Target 2 (vehicle limit 1 m/s)
@@ -108,6 +111,7 @@ class ScalingParams:
     def validate(self) -> None:
         require_bool("enabled", self.enabled)
         require_positive("spacing_m", self.spacing_m)
+        require_non_negative("spacing_margin_m", self.spacing_margin_m)
         require_positive("kappa", self.kappa)
         require_positive("threat_speed_m_s", self.threat_speed_m_s)
         if not self.transit_speed_m_s > self.threat_speed_m_s:
@@ -162,7 +166,8 @@ class Scenario:
             raise ParameterError("sensors.rate_hz", f"must be <= {1.0 / SIM_DT:g} Hz, got {self.sensors.rate_hz!r}")
         layout = self.layout
         if self.scaling.enabled:  # the rule sizes the spawn disc for n (apply_scaling)
-            radius = ring_radius(self.n_defenders, self.scaling.spacing_m, self.defender.encirclement.r_min)
+            radius = ring_radius(self.n_defenders, self.scaling.spacing_m + self.scaling.spacing_margin_m,
+                                 self.defender.encirclement.r_min)
             layout = replace(layout, min_separation_m=max(layout.min_separation_m, self.scaling.spacing_m))
             layout = replace(layout, spawn_radius_m=spawn_radius(self.n_defenders, layout, radius))
         if self.n_defenders > layout.capacity():
@@ -212,8 +217,10 @@ def spawn_radius(n: int, layout: LayoutParams, radius: float) -> float:
 def apply_scaling(scenario: Scenario) -> Scenario:
     """The scenario sized for its n Defenders by its ``scaling`` rule (unchanged if the rule is off).
 
-    Geometry. r_min grows to r = :func:`ring_radius` (n, spacing_m, r_min) so that neighbours at equal
-    gaps are ``spacing_m`` apart; Δ = r − r_min (configured) drives every other length, so the rule is
+    Geometry. r_min grows to r = :func:`ring_radius` (n, spacing_m + spacing_margin_m, r_min) so that
+    neighbours at equal gaps are ``spacing_m`` plus the margin apart (the gaps spread about equal: with no
+    margin, pairs came 0.30–0.40 m close in Phase 1 at n = 100, tuning seeds 1000–1001, 0.41–0.47 m at
+    n = 10); Δ = r − r_min (configured) drives every other length, so the rule is
     idempotent (a second application sees Δ = 0 and changes nothing but recomputing k_phi).
 
     Phase law. k_phi = κ (2π/n)²: the linearized gap dynamics are k_phi/D² times the ring Laplacian
@@ -256,7 +263,7 @@ def apply_scaling(scenario: Scenario) -> Scenario:
     n = scenario.n_defenders
     defender = scenario.defender
     enc = defender.encirclement
-    radius = ring_radius(n, rule.spacing_m, enc.r_min)
+    radius = ring_radius(n, rule.spacing_m + rule.spacing_margin_m, enc.r_min)
     growth = radius - enc.r_min
     ratio = enc.r_min / radius
     spacing = 2.0 * math.pi / n
