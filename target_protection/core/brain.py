@@ -59,13 +59,6 @@ _COLLAPSING = frozenset((Phase.NEUTRALIZATION, Phase.DONE))
 _SPACED = frozenset((Phase.TAKEOFF, Phase.PHASE1, Phase.PHASE2))  # the yaw keeps the neighbours in view
 
 
-def _velocity_xy(mean: TargetMean) -> tuple[float, float]:
-    """:attr:`TargetMean.velocity_xy` (m/s, ``odom``) as plain floats, without its array."""
-    if mean.stopped:
-        return 0.0, 0.0
-    return mean.speed * math.cos(mean.heading), mean.speed * math.sin(mean.heading)
-
-
 @dataclass(frozen=True, slots=True)
 class Telemetry:
     """What a Defender reports about itself at one tick (all in its own ``odom`` frame)."""
@@ -511,9 +504,8 @@ class DefenderBrain:
             breach_time = math.inf
             if neutralization.adaptive and ground is not None:
                 # This Defender's own estimates of both targets: its time to breach (s).
-                ix, iy, _ = centre.position.tolist()
-                gx, gy, _ = ground.position.tolist()
-                breach_time = time_to_breach((ix, iy), _velocity_xy(centre), (gx, gy), _velocity_xy(ground),
+                breach_time = time_to_breach(centre.position[:2].tolist(), centre.velocity_xy.tolist(),
+                                             ground.position[:2].tolist(), ground.velocity_xy.tolist(),
                                              neutralization.breach_distance)
             self._collapse_rate = collapse_rate(self._collapse_radius, breach_time, neutralization,
                                                 self._collapse_rate)

@@ -60,6 +60,7 @@ of 0.7 left 0.25 m (first 15 of those seeds). Hence on by default; ``adaptive: f
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -226,9 +227,8 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
     )
 
 
-def time_to_breach(intruder: tuple[float, float], intruder_velocity: tuple[float, float],
-                   ground: tuple[float, float], ground_velocity: tuple[float, float],
-                   breach_distance: float) -> float:
+def time_to_breach(intruder: Sequence[float], intruder_velocity: Sequence[float], ground: Sequence[float],
+                   ground_velocity: Sequence[float], breach_distance: float) -> float:
     """Estimated time (s) until Target 2 breaches Target 1, from one Defender's own estimates.
 
     intruder, ground: horizontal positions (m) of Target 2 and Target 1; *_velocity: their horizontal
