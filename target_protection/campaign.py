@@ -7,18 +7,21 @@ value of every swept key); a campaign runs it for every seed. Layout of the outp
 * a sweep: the same in ``DIR/<label>/`` for every point (label: ``key=value`` pairs, filesystem-safe),
   and the grid-level table ``DIR/sweep.csv`` and figure ``DIR/sweep.png`` (:mod:`analysis.sweep`).
 
-A run file holds ``{format, seed, scenario_hash, metrics, pcrb, consistency}``: the run's ``metrics.json``
-document, its posterior Cramér–Rao bound (:mod:`analysis.pcrb`) and its Target 1 consistency samples
-(rows t, Defender index, NEES, NIS; JSON null for a NaN). ``config.json`` holds the resolved scenario
-and its hash (SHA-256 of its canonical JSON). **Resume**: a seed whose run file parses, with the
-same seed, hash and file layout (``RUN_FORMAT``), is not run again; a folder holding another
-configuration is refused as a whole (:class:`CampaignError`), never mixed; a file that does not parse,
-or of an older layout, is run again. Every file is written to a temporary name and renamed, so an
-interrupted campaign leaves whole files only. A summary covers the seeds asked for, run now or earlier.
+A run file holds ``{format, seed, scenario_hash, code_hash, metrics, pcrb, consistency}``: the run's
+``metrics.json`` document, its posterior Cramér–Rao bound (:mod:`analysis.pcrb`) and its Target 1
+consistency samples (rows t, Defender index, NEES, NIS; JSON null for a NaN). ``config.json`` holds the
+resolved scenario and its hash (SHA-256 of its canonical JSON); ``code_hash`` is that of the package's
+source (:func:`code_hash`). **Resume**: a seed whose run file parses, with the same seed, scenario hash,
+code hash and file layout (``RUN_FORMAT``), is not run again; a folder holding another configuration is
+refused as a whole (:class:`CampaignError`), never mixed; a file that does not parse, of an older layout,
+or made by other code (*stale*: the package changed since) is run again. Every file is written to a
+temporary name and renamed, so an interrupted campaign leaves whole files only. A summary covers the
+seeds asked for, run now or earlier.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import json
@@ -75,6 +78,18 @@ class CampaignResult:
     summaries: list[dict[str, Any]]
     executed: int
     resumed: int
+    stale: int = 0  # of the executed: runs on file made by other code, run again
+
+
+@functools.cache
+def code_hash() -> str:
+    """SHA-256 of this package's Python source (every ``*.py`` under it, by relative path and content):
+    a run made by other code is not resumed, whatever its configuration."""
+    package = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        digest.update(path.relative_to(package).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
 
 
 def scenario_hash(scenario: Scenario) -> str:
@@ -186,7 +201,8 @@ def _run_path(folder: Path, seed: int) -> Path:
 
 
 def _load_run(path: Path, seed: int, expected_hash: str) -> dict[str, Any] | None:
-    """The finished run stored at ``path``, None if absent or unreadable; refuses another configuration."""
+    """The run stored at ``path`` (maybe stale: see its ``code_hash``), None if absent or unreadable;
+    refuses another configuration."""
     try:
         record = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -220,8 +236,8 @@ def _one_run(job: tuple[int, Scenario, str, int]) -> tuple[int, int, dict[str, A
     log = run(scenario, seed).log
     metrics = compute_metrics(log)
     samples = [[None if math.isnan(v) else v for v in row] for row in log.consistency.tolist()]
-    record = {"format": RUN_FORMAT, "seed": seed, "scenario_hash": digest, "metrics": metrics,
-              "pcrb": run_pcrb(log, scenario, metrics), "consistency": samples}
+    record = {"format": RUN_FORMAT, "seed": seed, "scenario_hash": digest, "code_hash": code_hash(),
+              "metrics": metrics, "pcrb": run_pcrb(log, scenario, metrics), "consistency": samples}
     return index, seed, record
 
 
@@ -259,13 +275,15 @@ def run_sweep(points: Sequence[GridPoint], seeds: Iterable[int], jobs: int, out:
             _check_folder(folder, point)
     records: list[dict[int, dict[str, Any]]] = [{} for _ in points]
     tasks: list[tuple[int, Scenario, str, int]] = []
+    stale = 0
     for index, (folder, point) in enumerate(zip(folders, points, strict=True)):
         for seed in seeds:
             record = _load_run(_run_path(folder, seed), seed, point.hash) if resume else None
-            if record is None:
-                tasks.append((index, point.scenario, point.hash, seed))
-            else:
+            if record is not None and record.get("code_hash") == code_hash():
                 records[index][seed] = record
+                continue
+            stale += record is not None
+            tasks.append((index, point.scenario, point.hash, seed))
     for folder, point in zip(folders, points, strict=True):
         (folder / "runs").mkdir(parents=True, exist_ok=True)
         config = {"scenario_hash": point.hash, "sweep": point.values, "scenario": asdict(point.scenario)}
@@ -299,7 +317,7 @@ def run_sweep(points: Sequence[GridPoint], seeds: Iterable[int], jobs: int, out:
         write_atomic(out / "sweep.csv", sweep_csv(rows))
         write_atomic(out / "sweep.png", sweep_figure(keys, rows))
     resumed = sum(len(r) for r in records) - len(tasks)
-    return CampaignResult(summaries, executed=len(tasks), resumed=resumed)
+    return CampaignResult(summaries, executed=len(tasks), resumed=resumed, stale=stale)
 
 
 def run_campaign(scenario: Scenario, seeds: Iterable[int], jobs: int, out: Path, resume: bool = True,

@@ -97,7 +97,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                            resume=not args.force)
     except CampaignError as error:
         raise UsageError(str(error)) from None
-    print(f"{result.executed} runs executed, {result.resumed} resumed")
+    stale = f" ({result.stale} of them stale: made by other code)" if result.stale else ""
+    print(f"{result.executed} runs executed{stale}, {result.resumed} resumed")
     if len(points) == 1 and not points[0].label:
         summary = result.summaries[0]
         print(json.dumps({k: summary[k] for k in ("runs", "success_rate", "consistency", "pcrb")}, indent=2))
@@ -230,8 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Monte Carlo over seeds, optionally over a grid of parameter values "
                                    "(--set, and --scenario a,b,c): DIR/runs/ and DIR/summary.json, or one such "
                                    "folder per grid point plus DIR/sweep.csv and DIR/sweep.png. Rerun into the "
-                                   "same DIR to resume: finished runs are kept, a DIR of another configuration is "
-                                   "refused.")
+                                   "same DIR to resume: finished runs are kept (those made by other code of the "
+                                   "package are run again), a DIR of another configuration is refused.")
     scenario_args(p)
     p.add_argument("--set", action="append", default=[], metavar="KEY=V1,V2,...",
                    help="sweep a scenario parameter over values (a YAML list without brackets); repeat for a grid "

@@ -14,6 +14,7 @@ from target_protection.analysis.sweep import HEADLINE
 from target_protection.campaign import (
     CampaignError,
     GridPoint,
+    code_hash,
     expand_grid,
     parse_sweep,
     point_label,
@@ -134,6 +135,40 @@ def test_resume_skips_finished_runs_and_the_summary_covers_all(tmp_path: Path) -
     assert ({k: v for k, v in resumed["metrics"].items() if not k.startswith(timing)}
             == {k: v for k, v in fresh["metrics"].items() if not k.startswith(timing)})
     assert resumed["consistency"]["instants"] > 0
+
+
+def test_runs_made_by_other_code_are_run_again(tmp_path: Path) -> None:
+    out = tmp_path / "stale"
+    run_sweep([tiny()], range(2), 1, out, progress=False)
+    path = out / "runs" / "seed-0001.json"
+    record = json.loads(path.read_text())
+    assert record["code_hash"] == code_hash()
+    fresh_metrics = record["metrics"]["phases"]
+    record["code_hash"] = "0" * 64  # as if the package had changed since this run
+    record["metrics"]["phases"] = "stale"
+    path.write_text(json.dumps(record))
+    result = run_sweep([tiny()], range(2), 1, out, progress=False)
+    assert (result.executed, result.stale, result.resumed) == (1, 1, 1)
+    rerun = json.loads(path.read_text())
+    assert rerun["code_hash"] == code_hash() and rerun["metrics"]["phases"] == fresh_metrics
+
+
+def test_code_hash_follows_the_package_source(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    package = tmp_path / "pkg"
+    (package / "core").mkdir(parents=True)
+    (package / "campaign.py").write_text("x = 1\n")
+    (package / "core" / "a.py").write_text("y = 2\n")
+    monkeypatch.setattr(campaign, "__file__", str(package / "campaign.py"))
+    hashes = []
+    for text in ("y = 2\n", "y = 3\n", "y = 2\n"):
+        (package / "core" / "a.py").write_text(text)
+        code_hash.cache_clear()
+        hashes.append(code_hash())
+    code_hash.cache_clear()
+    assert hashes[0] != hashes[1] and hashes[0] == hashes[2]
+    (package / "notes.txt").write_text("not source")
+    assert code_hash() == hashes[0]
+    code_hash.cache_clear()
 
 
 def test_a_folder_of_another_configuration_is_refused(tmp_path: Path) -> None:
