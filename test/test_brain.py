@@ -103,6 +103,22 @@ def test_bad_inputs_are_counted_not_used() -> None:
     np.testing.assert_allclose(brain.ground.estimate().position, [1.0, 0.0, -0.5], atol=1e-9)
 
 
+def test_a_late_target2_scan_does_not_make_the_last_sighting_older() -> None:
+    """Scans arrive out of capture order under latency jitter: the accepted late one is evidence, but the
+    last sighting (the intruder-lost timeout, the yaw policy) stays the newest capture stamp."""
+    brain = DefenderBrain(DefenderParams())
+    eye = np.eye(3)
+    for k in range(1, 121):
+        brain.on_odometry(Odometry(0.01 * k, np.zeros(3), eye, np.zeros(3)))
+    target, intruder = np.array([1.0, 0.0, -0.5]), np.array([3.0, 0.0, 1.0])
+    brain.on_scan(SensorScan(1.0, target, intruder, np.zeros((0, 3))))
+    brain.on_scan(SensorScan(1.2, target, intruder, np.zeros((0, 3))))
+    assert brain.intruder_last_seen == 1.2
+    brain.on_scan(SensorScan(1.1, target, intruder + 0.01, np.zeros((0, 3))))  # captured earlier, arrives later
+    assert brain.intruder.counters.counts == {"initialized": 1}  # all three accepted
+    assert brain.intruder_last_seen == 1.2
+
+
 def test_invalid_parameters_are_refused() -> None:
     from dataclasses import replace
 

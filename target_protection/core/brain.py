@@ -166,11 +166,14 @@ class DefenderBrain:
                 target_filter.predict(scan.stamp)
         if ground_rel is not None:
             self.last_ground_update = self.ground.update(scan.stamp, ground_rel + p, N)
-        intruder_measured = None
-        if intruder_rel is not None:
-            intruder_measured = intruder_rel + p
-            if self.intruder.update(scan.stamp, intruder_measured, N).accepted:
-                self._last_intruder_seen = scan.stamp
+        # Only a report the Target 2 track accepted (its first fix, or one inside its χ² gate) is evidence
+        # for the mission: a fake that disagrees with the track never counts toward detection.
+        intruder_measured = None if intruder_rel is None else intruder_rel + p
+        if intruder_measured is not None and not self.intruder.update(scan.stamp, intruder_measured, N).accepted:
+            intruder_measured = None
+        if intruder_measured is not None:
+            seen = self._last_intruder_seen  # a late scan must not make the last sighting older
+            self._last_intruder_seen = scan.stamp if seen is None else max(seen, scan.stamp)
 
         encircled = _ENCIRCLED.get(self.mission.phase)
         centre_rel = ground_rel if encircled == "ground" else intruder_rel if encircled == "intruder" else None
@@ -236,6 +239,11 @@ class DefenderBrain:
     @property
     def phase(self) -> Phase:
         return self.mission.phase
+
+    @property
+    def intruder_last_seen(self) -> float | None:
+        """Capture stamp (s) of the latest Target 2 report its track accepted; None before the first."""
+        return self._last_intruder_seen
 
     @property
     def radius(self) -> float:
@@ -329,10 +337,6 @@ class DefenderBrain:
     def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector,
                          ground: TargetMean | None, intruder: TargetMean | None) -> None:
         before = self.mission.phase
-        if scan and intruder_measured is not None and self._last_intruder_seen != t:
-            # Only a report the Target 2 track accepted at this scan (its first fix, or one inside its χ²
-            # gate) is evidence: a fake that disagrees with the track never counts toward detection.
-            intruder_measured = None
         if intruder is not None and (
             self._last_intruder_seen is None
             or t - self._last_intruder_seen > self.params.mission.intruder_lost_timeout_s
