@@ -140,6 +140,10 @@ def test_structural_rules() -> None:
     refused("loss.times_s", {"loss.names": ["d1"], "loss.times_s": []})
     refused("layout.spawn_radius_m", {"n_defenders": 100})
     assert load_scenario("paper", {"n_defenders": 100, "layout.spawn_radius_m": 3.0}).n_defenders == 100
+    # A Defender told it sees more than its sensor does would turn its neighbours out of view.
+    refused("defender.yaw.field_of_view", {"sensors.horizontal_fov": 2.0})
+    refused("defender.yaw.field_of_view", {"defender.yaw.field_of_view": 2.1}, "fov")
+    assert load_scenario("fov", {"defender.yaw.field_of_view": 1.5}).defender.yaw.field_of_view == 1.5
 
 
 def test_base_inheritance_deep_merges(tmp_path: Path) -> None:

@@ -164,6 +164,12 @@ class Scenario:
                                  f"must equal the simulator rate {1.0 / SIM_DT:g} Hz, got {rate!r}")
         if self.sensors.rate_hz * SIM_DT > 1.0:
             raise ParameterError("sensors.rate_hz", f"must be <= {1.0 / SIM_DT:g} Hz, got {self.sensors.rate_hz!r}")
+        sensor_fov = self.sensors.horizontal_fov
+        believed_fov = self.defender.yaw.field_of_view
+        if sensor_fov is not None and believed_fov > sensor_fov * (1.0 + 1e-12):
+            # A Defender that believes it sees more than its sensor does turns its neighbours out of view.
+            raise ParameterError("defender.yaw.field_of_view",
+                                 f"must be <= sensors.horizontal_fov ({sensor_fov!r} rad), got {believed_fov!r}")
         layout = self.layout
         if self.scaling.enabled:  # the rule sizes the spawn disc for n (apply_scaling)
             radius = ring_radius(self.n_defenders, self.scaling.spacing_m + self.scaling.spacing_margin_m,
