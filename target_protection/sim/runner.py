@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from target_protection.analysis.consistency import consistency_sample
-from target_protection.analysis.runlog import ABSENT, RunLog, allocate, sample_defender, truncate
+from target_protection.analysis.runlog import RunLog, allocate, sample_defender, truncate
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.types import Command, Phase
 from target_protection.sim.scenario import Scenario
@@ -54,19 +54,21 @@ def run(
         t = world.t
         commands: dict[str, Command] = {}
         truth = world.truth
-        for name in world.active_defenders():
+        active = world.active_defenders()
+        for name in active:
             brain = brains[name]
             started = clock() if time_steps else 0
             brain.on_odometry(world.odometry(name))
             updated = False
-            for scan in world.scans(name):
+            scans = world.scans(name)
+            for scan in scans:
                 brain.on_scan(scan)
                 updated |= brain.last_ground_update is not None and brain.last_ground_update.accepted
             command = brain.step(t)
             if time_steps:
                 step_ns.append(clock() - started)
             ground_fixes, intruder_fixes = fixes[name]
-            for scan in world.scans(name):  # outside the timed tick
+            for scan in scans:  # outside the timed tick
                 if scan.target_ground is not None:
                     ground_fixes.append(scan.stamp)
                 if scan.intruder is not None:
@@ -77,7 +79,7 @@ def run(
                 consistency.append(consistency_sample(
                     t, index[name], brain, truth.odom_from_world[index[name]], truth.ground_position,
                     truth.ground_heading, truth.ground_yaw_rate, truth.ground_speed))
-        _record(log, k, truth, brains, index, t)
+        _record(log, k, truth, [(index[name], brains[name]) for name in active], t)
         if on_tick is not None:
             on_tick(world, brains, commands)
         world.step(commands)
@@ -99,9 +101,9 @@ def run(
     return RunResult(log, step_ns)
 
 
-def _record(log: RunLog, k: int, truth: WorldTruth, brains: dict[str, DefenderBrain], index: dict[str, int],
-            t: float) -> None:
-    """Sample k: the truth, and every Defender's phase, filter means (no covariance), gaps and radius."""
+def _record(log: RunLog, k: int, truth: WorldTruth, active: list[tuple[int, DefenderBrain]], t: float) -> None:
+    """Sample k: the truth, and each active Defender's (log index, brain) phase, filter means (no
+    covariance), gaps and radius; a removed Defender's row keeps the log's ABSENT and NaN."""
     log.t[k] = t
     log.ground_position[k] = truth.ground_position
     log.ground_heading[k] = truth.ground_heading
@@ -111,14 +113,9 @@ def _record(log: RunLog, k: int, truth: WorldTruth, brains: dict[str, DefenderBr
     log.intruder_velocity[k] = truth.intruder_velocity
     log.defender_position[k] = truth.defender_positions
     log.odom_from_world[k] = truth.odom_from_world
-    present = np.isfinite(truth.defender_positions.sum(axis=1))  # a removed Defender is NaN
     phase, gaps, radius = log.phase[k], log.gaps[k], log.radius[k]
     est_ground, est_intruder = log.est_ground[k], log.est_intruder[k]
-    for name, brain in brains.items():
-        i = index[name]
-        if not present[i]:
-            phase[i] = ABSENT
-            continue
+    for i, brain in active:
         phase[i], ground_row, intruder_row, defender_gaps, radius[i] = sample_defender(brain)
         if ground_row is not None:
             est_ground[i] = ground_row
