@@ -722,14 +722,16 @@ def test_gap_covariance_is_consistent() -> None:
     assert float(np.mean(nees > 13.8)) < 0.01  # χ²(2) 99.9 % gate
 
 
-def closed_loop(params: PhaseFilterParams, feed_commands: bool, seed: int = 5) -> tuple[float, float, list[float]]:
+def closed_loop(params: PhaseFilterParams, feed_commands: bool, seed: int = 5,
+                law_gain: float = 0.0) -> tuple[float, float, list[float]]:
     """Three point Defenders from uneven phases (0°, 50°, 170°), each with its own filter driving
     the phase law (k_φ = 2.1, ω_d = 0.6 rad/s); actual rates lag the commands (τ = 0.3 s) and
     wander off them (Gauss–Markov, σ = 0.15 rad/s, 0.5 s: the vehicles' tracking of a manoeuvring
     target, of the order seen in the paper scenario). Each
     filter is fed its own actual rate (as odometry gives it) or, with ``feed_commands``, its command
-    (the earlier model), and the nominal rate. Returns the filtered and raw d_ahead RMSE (deg) over
-    the whole run, the spreading transient included, and the true gaps (deg) of the last 20 s."""
+    (the earlier model), the nominal rate and ``law_gain`` (the neighbours' k_φ, 0: unmodelled).
+    Returns the filtered and raw d_ahead RMSE (deg) over the whole run, the spreading transient
+    included, and the true gaps (deg) of the last 20 s."""
     rng = np.random.default_rng(seed)
     n, omega_d, dt = 3, 0.6, 0.01
     phases = np.radians([0.0, 50.0, 170.0])
@@ -757,7 +759,7 @@ def closed_loop(params: PhaseFilterParams, feed_commands: bool, seed: int = 5) -
         rates += (commands - rates) * (dt / 0.3)
         wander = decay * wander + 0.15 * math.sqrt(1.0 - decay * decay) * rng.standard_normal(n)
         for f, own in zip(filters, commands if feed_commands else rates + wander, strict=True):
-            f.predict(dt, float(own), omega_d)
+            f.predict(dt, float(own), omega_d, law_gain)
         phases = phases + (rates + wander) * dt
     return (math.degrees(float(np.sqrt(np.mean(np.square(filtered))))),
             math.degrees(float(np.sqrt(np.mean(np.square(raw))))), late)
@@ -773,3 +775,93 @@ def test_closed_loop_with_the_phase_law() -> None:
     # The wander keeps the formation breathing; the phase law holds it together.
     assert float(np.sqrt(np.mean(np.square(np.array(late) - 120.0)))) < 12.0
     assert min(late) > 60.0 and max(late) < 180.0
+
+
+def test_neighbour_phase_law_prediction_follows_the_formation() -> None:
+    """Three Defenders run the phase law on their true gaps (k_φ = 2.1, ω_d = 0.6 rad/s), noise-free,
+    integrated finely (RK4, 1 ms) from uneven phases: a filter started at the ego's true gaps and fed
+    its true rate predicts the gaps the ODE gives for 1.5 s when it adds the neighbours' laws (each well
+    within a wide limit), and drifts off by the neighbours' corrections without them. With the default
+    limit the faster neighbour's correction is clipped, so the prediction lies between the two."""
+    k_phi, omega_d = 2.1, 0.6
+
+    def rates_of(phases: np.ndarray) -> np.ndarray:
+        order = np.argsort(phases % TWO_PI)
+        out = np.empty(3)
+        for position, ego in enumerate(order):
+            leader, follower = order[(position + 1) % 3], order[(position - 1) % 3]
+            ahead = (phases[leader] - phases[ego]) % TWO_PI
+            behind = (phases[ego] - phases[follower]) % TWO_PI
+            out[ego] = phase_law(omega_d, (ahead, behind), k_phi, 3.0, 0.05)
+        return out
+
+    start = np.array([0.0, 1.7, 3.9])  # gaps 1.7, 2.2, 2.38 rad: laws −0.32, +0.06, +0.26 rad/s
+    truth = [start.copy()]
+    phases, h = start.copy(), 0.001
+    for step in range(1500):
+        k1 = rates_of(phases)
+        k2 = rates_of(phases + 0.5 * h * k1)
+        k3 = rates_of(phases + 0.5 * h * k2)
+        k4 = rates_of(phases + h * k3)
+        phases = phases + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if step % 10 == 9:
+            truth.append(phases.copy())
+
+    def predicted_error(limit: float, law_gain: float) -> float:
+        f = PhaseGapFilter(PhaseFilterParams(neighbour_law_limit=limit))
+        positions = on_circle(start, 0.5, np.zeros(3))
+        target_rel, friendlies_rel = scan(positions, np.zeros(3), 0)
+        m = measure_gaps(target_rel, friendlies_rel, SIGMA, MIN_R)
+        assert m is not None
+        f.update(m)
+        worst = 0.0
+        for tick in range(150):
+            f.predict(0.01, float(rates_of(truth[tick])[0]), omega_d, law_gain)
+            true_gaps = reference_gaps(on_circle(truth[tick + 1], 0.5, np.zeros(3)), np.zeros(3), 0)
+            worst = max(worst, abs(wrapped(f.gaps[0] - true_gaps[0])), abs(wrapped(f.gaps[1] - true_gaps[1])))
+        return worst
+
+    modelled, unmodelled, clipped = predicted_error(5.0, k_phi), predicted_error(5.0, 0.0), predicted_error(0.1, k_phi)
+    print(f"worst gap error over 1.5 s: neighbours' law {modelled:.4f} rad, clipped at 0.1 rad/s {clipped:.4f} rad, "
+          f"none {unmodelled:.4f} rad")
+    # Euler at 10 ms on rates that change by ~0.1 rad/s² leaves ~1e-3 rad; the unmodelled corrections ~0.15 rad.
+    assert modelled < 5e-3
+    assert unmodelled > 0.1 and modelled < 0.05 * unmodelled
+    assert modelled < clipped < unmodelled
+    # Off (limit 0), and with a neighbour count other than two, the law adds nothing.
+    off = PhaseGapFilter(PhaseFilterParams(neighbour_law_limit=0.0))
+    off.update(measurement(1.7, 2.38))
+    off.predict(0.01, 0.6, 0.6, k_phi)
+    assert off.gaps == pytest.approx((1.7, 2.38), abs=1e-12)
+    one = PhaseGapFilter(PhaseFilterParams())
+    one.update(measurement(1.7, n=1))
+    one.predict(0.01, 0.6, 0.6, k_phi)
+    assert one.gaps == pytest.approx((1.7, TWO_PI - 1.7), abs=1e-12)
+    with pytest.raises(ValueError):
+        one.predict(0.01, 0.6, 0.6, -1.0)
+    # A gap unmeasured for more than two scans (the follower unseen, the leader's gap updated alone) is
+    # stale: the law is left out then, and back with the next scan of both.
+    stale = PhaseGapFilter(PhaseFilterParams())
+    stale.update(measurement(1.7, 2.38))
+
+    def law_step() -> float:
+        before = stale.gaps[0]
+        stale.predict(0.01, 0.6, 0.6, k_phi)
+        return stale.gaps[0] - before
+
+    far = TWO_PI - 1.7 - 2.38
+    assert law_step() == pytest.approx(min(0.5, k_phi * (1 / 1.7 - 1 / far)) * 0.01, rel=1e-9)
+    for scans in range(1, 5):
+        assert stale.update(measurement(stale.gaps[0], n=1))  # fits d_ahead alone: a partial update
+        assert (law_step() != 0.0) == (scans <= 2)
+    assert stale.update(measurement(*stale.gaps))
+    assert law_step() != 0.0
+
+
+def test_neighbour_phase_law_helps_in_closed_loop() -> None:
+    """The closed loop of :func:`closed_loop` (lagging, wandering vehicles spreading from 0°, 50°, 170°):
+    predicting the neighbours' laws lowers the d_ahead RMSE against the truth (4 seeds)."""
+    with_law = [closed_loop(PhaseFilterParams(), feed_commands=False, seed=s, law_gain=2.1)[0] for s in range(4)]
+    without = [closed_loop(PhaseFilterParams(), feed_commands=False, seed=s)[0] for s in range(4)]
+    print(f"closed loop d_ahead RMSE: neighbours' law {np.mean(with_law):.2f} deg, without {np.mean(without):.2f} deg")
+    assert np.mean(with_law) < 0.98 * np.mean(without)  # 2.72° against 2.82°

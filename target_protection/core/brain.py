@@ -82,6 +82,11 @@ class DefenderBrain:
         self.ground = TargetLIEKF(params.target_ground)
         self.intruder = TargetLIEKF(params.target_aerial)
         self.gap_filter = PhaseGapFilter(params.phase_filter)
+        enc = params.encirclement
+        # k_φ the leader and follower run their phase law with, for the gap filter's prediction of it (two
+        # neighbours: n = 3). Not with a radial band (large swarms): two friendlies in the band need not be all.
+        self._neighbour_law_gain = 0.0 if params.phase_filter.radial_band > 0.0 else (
+            enc.kappa * (2.0 * math.pi / 3.0) ** 2 if enc.kappa > 0.0 else enc.k_phi)
         self.flocking = Flocking(params.flocking)
         self.mission = PhaseManager(params.mission, params.encirclement.r_min, params.flocking.arrival_factor)
         self.counters = Counters()
@@ -215,7 +220,7 @@ class DefenderBrain:
         if self.gap_filter.initialized:
             centre = ground if _ENCIRCLED.get(self.mission.phase) == "ground" else intruder
             own_rate = own_angular_rate(own, centre, self._own_rate, self.params.phase_filter.min_radius)
-            self.gap_filter.predict(dt, own_rate, self._nominal_rate)
+            self.gap_filter.predict(dt, own_rate, self._nominal_rate, self._neighbour_law_gain)
         self._advance_mission(t, False, None, own.position, ground, intruder)
         command = self._command(t, own, ground, intruder)
         if command is None:

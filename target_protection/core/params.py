@@ -138,6 +138,9 @@ class PhaseFilterParams:
     # Consecutive scans a neighbour must stay unseen (or none be seen) before the filter re-initializes
     # (or resets): a dropped or out-of-view friendly is not a lost one.
     missing_scans: int = 8
+    # rad/s: with two neighbours (n = 3) the prediction adds their own phase-law corrections, each clipped to
+    # this (a neighbour still arriving, or saturated, does not run the law as predicted); 0 = off (phase_gaps)
+    neighbour_law_limit: float = 0.5
 
     def validate(self) -> None:
         require_positive("initial_std", self.initial_std)
@@ -152,6 +155,7 @@ class PhaseFilterParams:
         require_range("gap_guard", self.gap_guard, 1e-6, 0.5)
         require_non_negative("radial_band", self.radial_band)
         require_int_at_least("missing_scans", self.missing_scans, 1)
+        require_non_negative("neighbour_law_limit", self.neighbour_law_limit)
 
 
 @dataclass(frozen=True)

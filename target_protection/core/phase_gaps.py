@@ -68,6 +68,33 @@ Decisions (beyond the paper):
   rad/s for the same reason. The rate states cannot follow that from 10 Hz gaps (their estimate
   leaves the rate error as it is); replayed with the true gap rate instead, d_ahead RMSE would be
   1.6° (Phase 1), so the filter is rate-limited, not noise-limited.
+* **Neighbours' phase law** (``law_gain``, ``neighbour_law_limit``). The leader and the follower run the
+  same phase law as the ego, and with two neighbours (n = 3) the ego knows their gaps: the leader's are
+  (2π − d_ahead − d_behind, d_ahead), the follower's (d_behind, 2π − d_ahead − d_behind). The prediction
+  adds their corrections u_k = k_φ(1/d_ahead − 1/d_far), u_j = k_φ(1/d_far − 1/d_behind) from the
+  estimated gaps, each clipped to ±``neighbour_law_limit``: unclipped, the entry into Phase 2 (a
+  neighbour still arriving runs no law; a far-off one saturates at ω_max) cost 2° of Phase-2 RMSE in
+  replays. Only the mean takes it; the covariance keeps the linear model (the law's Jacobian, about
+  −1/s on the gap, would only shrink P: conservative). Why: before, the neighbours' corrections were
+  left to β, which 10 Hz gaps cannot estimate. Replayed on recorded closed-loop runs (seeds 1000–1015),
+  limit 0.1/0.3/0.5/0.7/1.0 rad/s and unclipped: 0.5 is best in Phase 2 and flat in Phase 1; modelling
+  the neighbours' lag (a low-pass on u, τ 0.05–0.4 s) or another gain was no better. Closed loop,
+  seeds 1000–1029: Phase 1 3.14° → 3.06°, Phase 2 3.02° → 2.79°. It is left out while a gap has gone
+  unmeasured for more than :data:`_LAW_MISSING_SCANS` scans (its estimate is stale then). Phase-1 RMSE,
+  seeds from 1000, law off / always / up to 2 scans missed / none missed: ``dropout`` 5.60° / 4.41° /
+  4.48° / 5.12° (10 seeds), ``fov`` 5.96° / 6.88° / 6.16° / 6.15° (20 seeds; dominated by a few
+  Defenders at 12–22°, in every variant).
+* **What still limits the gaps** (checked by replays of seeds 1000–1015, session 4). The error grows
+  from 2.8° right after a scan to 3.4° before the next: the predicted gap rate is off by 0.25 rad/s RMS
+  per gap (correlation −0.23 between the two gaps; it oscillates, autocorrelation 0 at 0.5 s and −0.24
+  at 1 s). Its own part (≈ 0.1 rad/s) is the own target filter's velocity error seen tangentially;
+  those of the neighbours (≈ 0.11 rad/s each) are theirs, two-thirds of it common to all three (the
+  target filters lag the same target). Neither is visible to the Defender: the own rate from a
+  commanded rate, a low-passed target velocity (τ 0.05–0.4 s), a low-passed ω_d (0.3–3 s), a damped
+  second-order rate model fitted to that oscillation, or the circumcentre of the three Defenders as a
+  gap centre were all no better (the last much worse: their radii differ), and Q, R, τ, α, the gate are
+  flat within ±0.03°. A run's gap RMSE follows its target-filter RMSE (2.8° at 20 mm, 3.3° at 22–23 mm):
+  the target estimate is the lever.
 * **One neighbour** (one friendly seen, or n = 2): d_behind ≡ 2π − d_ahead and β_j ≡ β_k (the
   leader is the follower). The filter then runs on (d_ahead, β_k, c) alone (1-D updates with
   H = [1, 0, 0, 0, 0]) and keeps the other entries and the covariance exactly dependent.
@@ -114,6 +141,10 @@ TWO_PI = 2.0 * math.pi
 # Friendlies up to this many are associated with a float loop; beyond, numpy's per-call overhead
 # is repaid (measured crossover on this machine: about 25, ~7 µs).
 _LOOP_MAX_FRIENDLIES = 24
+# The neighbours' phase law is predicted while neither gap has gone unmeasured for more scans than this: a
+# gap unseen for long is stale, and the laws predicted from it pull both gaps (and, with a limited view, the
+# yaw set-point that follows them) off; a scan or two unseen, as with dropout, is harmless (module doc).
+_LAW_MISSING_SCANS = 2
 # Index of P[i][j] in the filter's upper-triangle list, and the (i, j) of each entry.
 _UPPER = [(i, j) for i in range(5) for j in range(i, 5)]
 _INDEX = [[_UPPER.index((min(i, j), max(i, j))) for j in range(5)] for i in range(5)]
@@ -300,6 +331,7 @@ class PhaseGapFilter:
         self._gate_2 = math.inf if gate_probability >= 1.0 else float(chi2.ppf(gate_probability, 2))
         self._reinit_after = reinit_after_rejections
         self._missing_scans = params.missing_scans
+        self._law_limit = params.neighbour_law_limit
         # Mean transition of the last predict step (dt, e^{−dt/τ}, τ(1 − e^{−dt/τ})), reused while dt repeats.
         self._step = (math.nan, 1.0, 0.0)
         self.counters = Counters()
@@ -354,15 +386,21 @@ class PhaseGapFilter:
         """The mean [d_ahead, d_behind, β_k, β_j, c] (rad, rad, rad/s, rad/s, rad/s), gaps unclamped."""
         return (self._da, self._db, self._rk, self._rj, self._c)
 
-    def predict(self, dt: float, own_rate: float, nominal_rate: float) -> None:
+    def predict(self, dt: float, own_rate: float, nominal_rate: float, law_gain: float = 0.0) -> None:
         """Advance the mean by ``dt`` s with the own measured angular rate ω_i and the nominal rate
-        ω_d (rad/s, CCW about the target): ḋ_ahead = ω_d + c + β_k − ω_i, ḋ_behind = ω_i − ω_d − c − β_j.
+        ω_d (rad/s, CCW about the target): ḋ_ahead = ω_d + c + β_k + u_k − ω_i,
+        ḋ_behind = ω_i − ω_d − c − β_j − u_j.
 
-        The covariance is propagated lazily (at the next update or read): the model is linear
+        law_gain: k_φ of the neighbours' phase law, rad²/s (0: none). With exactly two neighbours (n = 3)
+        u_k, u_j are the leader's and the follower's own phase-law corrections, predicted from the
+        estimated gaps while both are measured (module doc, *Neighbours' phase law*); otherwise 0.
+        The covariance is propagated lazily (at the next update or read): the linear part of the model is
         time-invariant, so one closed-form step over the elapsed time equals the tick-by-tick one.
         """
-        if not (0.0 <= dt < math.inf and math.isfinite(own_rate) and math.isfinite(nominal_rate)):
-            raise ValueError(f"predict needs finite dt >= 0 and rates, got {dt!r}, {own_rate!r}, {nominal_rate!r}")
+        if not (0.0 <= dt < math.inf and math.isfinite(own_rate) and math.isfinite(nominal_rate)
+                and 0.0 <= law_gain < math.inf):
+            raise ValueError(f"predict needs finite dt >= 0, rates and law_gain >= 0, got {dt!r}, {own_rate!r}, "
+                             f"{nominal_rate!r}, {law_gain!r}")
         if not self.initialized:
             return
         step_dt, decay, gain = self._step
@@ -371,8 +409,24 @@ class PhaseGapFilter:
             decay = 1.0 - gain / self._tau
             self._step = (dt, decay, gain)
         drift = (nominal_rate + self._c - own_rate) * dt
-        self._da = _wrap_2pi(self._da + drift + gain * self._rk)
-        self._db = _wrap_2pi(self._db - drift - gain * self._rj)
+        lead = follow = 0.0
+        limit = self._law_limit
+        missing = self._missing
+        if (law_gain > 0.0 and limit > 0.0 and self.n_neighbours == 2 and missing[0] <= _LAW_MISSING_SCANS
+                and missing[1] <= _LAW_MISSING_SCANS):
+            # Clamped as :attr:`gaps` (conditional expressions: min/max calls cost ~3× as much per tick).
+            low, high = self._guard, TWO_PI - self._guard
+            d_ahead, d_behind = self._da, self._db
+            d_ahead = low if d_ahead < low else high if d_ahead > high else d_ahead
+            d_behind = low if d_behind < low else high if d_behind > high else d_behind
+            far = TWO_PI - d_ahead - d_behind  # the leader's gap ahead, the follower's behind
+            far = low if far < low else high if far > high else far
+            lead = law_gain * (1.0 / d_ahead - 1.0 / far)
+            follow = law_gain * (1.0 / far - 1.0 / d_behind)
+            lead = (limit if lead > limit else -limit if lead < -limit else lead) * dt
+            follow = (limit if follow > limit else -limit if follow < -limit else follow) * dt
+        self._da = _wrap_2pi(self._da + drift + gain * self._rk + lead)
+        self._db = _wrap_2pi(self._db - drift - gain * self._rj - follow)
         self._rk *= decay
         self._rj *= decay
         self._pending += dt
