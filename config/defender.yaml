@@ -6,7 +6,7 @@
     control_rate_hz: 100.0
     target_ground:
       initial_std: [0.05, 0.05, 3.141592653589793, 0.5, 0.2, 0.05]
-      process_std: [0.015, 0.015, 0.1, 0.6, 0.07, 0.0001]
+      process_std: [0.01, 0.01, 0.1, 0.6, 0.07, 0.0001]
       measurement_std: 0.02
       gate_probability: 0.999
       lost_after_rejections: 3
@@ -22,6 +22,8 @@
       zupt_start_yaw_rate_std: 0.5
       zupt_lateral_std: 0.03
       zupt_entry_window_s: 1.0
+      zupt_entry_heading_std: 0.66
+      zupt_unresolved_lateral: false
     target_aerial:
       initial_std: [1.0, 1.0, 3.141592653589793, 0.5, 0.3, 0.2]
       process_std: [0.03, 0.03, 0.2, 0.3, 0.1, 0.07]
@@ -40,6 +42,8 @@
       zupt_start_yaw_rate_std: 0.5
       zupt_lateral_std: 0.03
       zupt_entry_window_s: 1.0
+      zupt_entry_heading_std: 0.66
+      zupt_unresolved_lateral: false
     phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.15, rate_time_constant: 0.5,
       offset_drift_std: 0.03, measurement_std: 0.02, raw_centre_weight: 0.35, estimate_std: 0.019,
       min_radius: 0.05, gap_guard: 0.05, radial_band: 0.0, missing_scans: 8, neighbour_law_limit: 0.5}

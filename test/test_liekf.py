@@ -469,6 +469,44 @@ def test_a_start_from_a_stop_is_covered_by_the_held_covariance() -> None:
     assert average.max() <= chi2.ppf(0.999, 6 * runs) / runs
 
 
+def test_a_start_before_the_heading_is_known_is_covered_with_zupt_unresolved_lateral() -> None:
+    """Monte Carlo (M = 40): a target standing still from its first fix (heading never resolved) drives
+    off after 3 s. With the lateral start noise at its uniform-heading limit (zupt_unresolved_lateral)
+    the per-instant average NEES over the 1.5 s after the start stays, on average over that window,
+    within the χ²(6M)/M 99.9 % bound (peak ≈ 11 at the exit, 0.6 s after the start). Without it (the
+    default) the held position narrows to σ ≈ 4 mm: window average ≈ 13, peak ≈ 44 (5.3 and 11 with it)."""
+    params = replace(PARAMS, zupt_unresolved_lateral=True)
+    truth = scripted_truth([(3.0, 0.0, 0.0), (3.0, 0.2, 0.0)])
+    go, runs = 300, 40
+    values = []
+    for seed in range(runs):
+        _, log = run_filter(truth, np.random.default_rng(700 + seed), params)
+        assert log[go // 10 - 1][1].stopped  # still held at the start
+        values.append([nees(e, *truth[k, 1:]) for k, e, _ in log if go <= k < go + 150])
+    average = np.mean(values, axis=0)
+    assert average.mean() <= chi2.ppf(0.999, 6 * runs) / runs
+    assert average.max() <= 15.0
+
+
+def test_the_heading_at_hold_entry_is_not_overconfident() -> None:
+    """Monte Carlo (M = 40) of a drive ending in a SPEC §7 stop that turns in place at U(−0.8, 0.8) rad/s:
+    over the first second of the hold the per-instant average of the heading's ξ_θ²/P_θ stays under the
+    χ²(M)/M 99.9 % bound. The entry window's motionless fixes inform the moving model's heading only
+    through a v̂ of noise size; without zupt_entry_heading_std the average was 2.7–3.2."""
+    runs, values = 40, []
+    for seed in range(runs):
+        rng = np.random.default_rng(800 + seed)
+        rotation = float(rng.uniform(-0.8, 0.8))
+        truth = scripted_truth([(4.0, 0.25, float(rng.uniform(-1.0, 1.0))), (4.0, 0.0, rotation)],
+                               theta0=float(rng.uniform(-3.0, 3.0)))
+        _, log = run_filter(truth, rng)
+        entry = next(i for i, (k, e, _) in enumerate(log) if k > 400 and e.stopped)
+        values.append([error_state(e, *truth[k, 1:])[2] ** 2 / e.covariance[2, 2] for k, e, _ in log[entry:entry + 10]])
+    average = np.mean(values, axis=0)
+    assert average.max() <= chi2.ppf(0.999, runs) / runs
+    assert average.min() >= chi2.ppf(0.001, runs) / runs
+
+
 def ghost(rng: np.random.Generator, point: np.ndarray) -> np.ndarray:
     """A report 1–2 m from ``point`` in a uniformly random direction (SPEC §7 outliers, spoofed ghosts):
     3D for a (3,) point, horizontal for a (2,) one."""
@@ -866,14 +904,16 @@ def test_monte_carlo_nis_is_consistent_and_rmse_meets_the_target(monte_carlo: di
 
 
 def test_monte_carlo_nees_level(monte_carlo: dict[str, float]) -> None:
-    """Guard on the NEES level reached (0.82 of instants in band, mean 5.9; 0.6 and 6.7 before the start
-    hazard and the entry test)."""
+    """Guard on the NEES level reached (0.82 of instants in band, mean 5.8; 0.6 and 6.7 before the start
+    hazard and the entry test; 0.82 and 5.9 before zupt_entry_heading_std and x, y noise 0.01)."""
     assert 5.0 <= monte_carlo["nees_mean"] <= 7.0
     assert monte_carlo["nees_in_band"] >= 0.75
 
 
-@pytest.mark.xfail(strict=True, reason="NEES in band at ~82 % of instants, not 90 %: the random-walk (ω, v) model "
-                   "is pessimistic in steady driving (NEES ≈ 3.7) and overconfident right after SPEC §7's "
-                   "command steps (≈ 7); the per-instant average over runs mixes both; see the LIEKF report")
+@pytest.mark.xfail(strict=True, reason="NEES in band at ~82 % of instants, not 90 %: the per-instant mean is ≈ 6 but "
+                   "the NEES samples are overdispersed (variance ≈ 30 against χ²(6)'s 12): SPEC §7's command "
+                   "steps, starts and stops are jumps the fixes resolve only after 0.3–0.6 s, so a single "
+                   "Gaussian is pessimistic before and overconfident after each; switched-noise models (triggered "
+                   "by NIS or innovation bias, even by the true command times) did not raise the fraction")
 def test_monte_carlo_nees_in_band_at_90_percent(monte_carlo: dict[str, float]) -> None:
     assert monte_carlo["nees_in_band"] >= 0.90

@@ -37,8 +37,15 @@ Decisions beyond the paper (evidence: Monte Carlo on tuning seeds >= 1000, SPEC 
   before the hold ends; the position gets zupt_lateral_std² (1 − e^{−2σ_θ²})/2 more noise on
   both axes (with the heading uncertain a start goes sideways or backwards, which v̂ ≥ 0 cannot
   follow, as often as forward; isotropic, so frame-invariant). A track whose heading was never
-  resolved has no forward direction: v stays decoupled and that noise off (it only delayed the
-  first exit, which the line fit detects). The held Jacobian is
+  resolved has no forward direction: v stays decoupled, and the lateral noise is off or, with
+  zupt_unresolved_lateral, at its limit for a uniform heading, zupt_lateral_std²/2 (off, a
+  track held since its first fix narrows to σ ≈ 4 mm and a start puts NEES at 100–300: a fifth
+  of all NEES excess on seeds 1000–1029, in the first seconds, where every run starts alike; on,
+  NEES in band +0.006 there but Phase 1 RMSE +0.5 %, so off by default). At entry the
+  heading variance grows by zupt_entry_heading_std²: the entry window's fixes showed no
+  significant motion, so the heading information the moving model drew from them (through a
+  v̂ of noise size) is spurious, and the target may have been turning in place meanwhile
+  (RMS heading error at entry 0.85 rad against σ_θ 0.42 before). The held Jacobian is
   taken at v̂ = 0: a stopped target's fixes carry no heading (linearized at the small v̂ of a
   hold, the noise made σ_θ collapse: heading NEES 3 while held). Leave when v̂ is significant
   (χ²(1) ZUPT_EXIT_SPEED_PROBABILITY, heading resolved), when the newest fixes are displaced
@@ -326,6 +333,7 @@ class TargetLIEKF:
         self._q_held = q_held
         self._q_held_now = q_held.copy()  # with the lateral start noise of the current hold (_materialize)
         self._q_lateral = params.zupt_lateral_std**2
+        self._unresolved_lateral = 0.5 if params.zupt_unresolved_lateral else 0.0  # (1 − e^{−2σ²})/2 as σ_θ → ∞
         self._entry_chi2 = float(chi2.ppf(ZUPT_ENTRY_PROBABILITY, 2))
         self._exit_speed_chi2 = float(chi2.ppf(ZUPT_EXIT_SPEED_PROBABILITY, 1))
         self._P0 = np.square(np.asarray(params.initial_std, dtype=float))
@@ -524,7 +532,7 @@ class TargetLIEKF:
         resolved = self._resolved
         lateral = -1.0
         if self._stopped:
-            lateral = 0.5 * (1.0 - math.exp(-2.0 * self._P_post[2, 2])) if resolved else 0.0
+            lateral = 0.5 * (1.0 - math.exp(-2.0 * self._P_post[2, 2])) if resolved else self._unresolved_lateral
         key = (omega, speed, lateral, resolved)
         if key != self._cache_key:
             self._cache.clear()
@@ -689,16 +697,20 @@ class TargetLIEKF:
     # ---------------------------------------------------------------------------------- ZUPT
 
     def _enter_hold(self) -> None:
-        """Stopped: v̂ = 0; ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std.
+        """Stopped: v̂ = 0; ω̂ re-anchored at 0 with σ = zupt_yaw_rate_std; heading variance + zupt_entry_heading_std².
 
         The re-anchoring is a zero pseudo-measurement of the stop's yaw rate, a new variable (the
         driving yaw rate ends with the stop), so it informs no other state. v keeps its variance
         and correlations (v̂ < zupt_enter_speed ≪ σ_v: setting it to 0 is a shift within its noise).
+        The heading's added variance undoes what the moving model drew from the motionless fixes of
+        the entry window (module docstring); P stays SPD.
         """
         self._stopped = True
         self._speed = self._omega = 0.0
         pin = self._params.zupt_yaw_rate_std
-        _isolate(self._P, 3, pin * pin)
+        P = self._P
+        _isolate(P, 3, pin * pin)
+        P[2, 2] += self._params.zupt_entry_heading_std ** 2
         self._hold_fixes = ()
 
     def _leave_hold_if_moving(self) -> None:

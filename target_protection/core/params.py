@@ -34,9 +34,11 @@ class TargetFilterParams:
     # Tuned with per-instant NEES/NIS on seeds >= 1000 (liekf.py): ω's and v's densities cover the teleop
     # command steps while driving (ω: ~1.7 rad²/s² every ~2.5 s ≈ 0.8 rad/s/√s as white noise; 0.9 before,
     # 0.6 now: with stops and starts modelled by the hold, 0.9 and v's 0.1 left steady driving at NEES ≈ 3.7);
-    # z_g is flat ground with a fixed marker.
+    # z_g is flat ground with a fixed marker. x, y 0.015 → 0.01 with zupt_entry_heading_std (session 4): that
+    # makes holds more uncertain, this the moving model less (NEES mean 5.7 → 6.0, in band 0.775 → 0.788 on
+    # seeds 1000–1029; paper RMSE unchanged, ``stops`` Phase 1 RMSE +0.9 %).
     initial_std: tuple[float, ...] = (0.05, 0.05, math.pi, 0.5, 0.2, 0.05)
-    process_std: tuple[float, ...] = (0.015, 0.015, 0.1, 0.6, 0.07, 1e-4)
+    process_std: tuple[float, ...] = (0.01, 0.01, 0.1, 0.6, 0.07, 1e-4)
     measurement_std: float = 0.02
     gate_probability: float = 0.999  # χ²(3) quantile for NIS gating; 1.0 disables gating
     # Consecutive gated updates before re-initialization, which then also needs reinit_consistent_fixes of
@@ -66,6 +68,14 @@ class TargetFilterParams:
     zupt_start_yaw_rate_std: float = 0.5
     zupt_lateral_std: float = 0.03
     zupt_entry_window_s: float = 1.0  # s: recent fixes whose fitted velocity must be insignificant to stop
+    # rad: heading σ added at hold entry (liekf.py): the entry window's motionless fixes informed the moving
+    # model's heading only through a v̂ of noise size, and the target may have turned in place meanwhile;
+    # 2 zupt_yaw_rate_std zupt_entry_window_s (RMS heading error at entry 0.85 rad against σ_θ 0.42 without;
+    # NEES in band 0.746 → 0.775 on seeds 1000–1029, Phase 1 RMSE unchanged; 3 × did no better).
+    zupt_entry_heading_std: float = 0.66
+    # A held track whose heading was never resolved gets the lateral start noise at its uniform-heading
+    # limit zupt_lateral_std²/2 (liekf.py): NEES in band +0.006, Phase 1 RMSE +0.5 % (seeds 1000–1029).
+    zupt_unresolved_lateral: bool = False
 
     def validate(self) -> None:
         require_all_positive("initial_std", self.initial_std, 6)
@@ -88,6 +98,8 @@ class TargetFilterParams:
         require_non_negative("zupt_start_yaw_rate_std", self.zupt_start_yaw_rate_std)
         require_non_negative("zupt_lateral_std", self.zupt_lateral_std)
         require_non_negative("zupt_entry_window_s", self.zupt_entry_window_s)
+        require_non_negative("zupt_entry_heading_std", self.zupt_entry_heading_std)
+        require_bool("zupt_unresolved_lateral", self.zupt_unresolved_lateral)
 
 
 def _aerial_filter() -> TargetFilterParams:
