@@ -5,6 +5,7 @@ short headless runs at n = 10, 30 and 100 that spread without a collision."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -13,7 +14,7 @@ import pytest
 
 from target_protection.analysis.metrics import count_collisions, formation_error_series, phase1_spacing_time
 from target_protection.core import flocking as flocking_module
-from target_protection.core.encirclement import encircle, stable_k_phi_bound, stable_kappa
+from target_protection.core.encirclement import encircle, phase_law, stable_k_phi_bound, stable_kappa
 from target_protection.core.flocking import Flocking, _greedy_pairs
 from target_protection.core.params import EncirclementParams, FlockingParams
 from target_protection.core.phase_gaps import measure_gaps
@@ -324,6 +325,107 @@ def test_radius_floor_holds_a_newcomer_above_the_ring_within_the_approach_limit(
     collapse = encircle(own, target, np.zeros(2), None, params, 0.01, 0.0, radius=3.0, radius_floor=9.0)
     assert math.hypot(collapse.position[0], collapse.position[1]) == pytest.approx(3.0)
 
+def test_gap_slots_send_newcomers_evenly_into_the_ring_gaps_their_rank_slots_fall_in() -> None:
+    """rim_gap: a partly filled ring round the goal (members within the arrival radius) and a one-sided
+    swarm of newcomers outside it. Each newcomer's goal bearing is checked against a brute-force reference
+    (rank slots of all Defenders, the ring interval each newcomer's slot lies in, even shares of it), and
+    no goal lies within a fifth of the equal spacing of a ring member (the join next to a member)."""
+    rng = np.random.default_rng(11)
+    centre = np.array([0.5, -1.0])
+    radius, params = 8.0, replace(FlockingParams(), rim_rank=True, rim_gap=True, rim_max_turn=math.pi)
+    ring_bearings = np.sort(rng.uniform(-math.pi, math.pi, 9))
+    new_bearings = np.sort(rng.uniform(-0.6, 0.6, 14)) + 1.0
+    bearings = np.r_[ring_bearings, new_bearings]
+    distances = np.r_[np.full(9, radius), rng.uniform(12.5, 14.0, 14)]  # arrival radius 1.5 r = 12 m
+    points = centre + distances[:, None] * np.c_[np.cos(bearings), np.sin(bearings)]
+    m = points.shape[0]
+    centroid = points.mean(axis=0) - centre
+    beta = math.atan2(centroid[1], centroid[0])
+    # Reference: bearings counted from β − π, rank slots of all m, ring intervals by plain loops.
+    frame = [(b - beta + math.pi) % TWO_PI for b in bearings]
+    order = sorted(range(m), key=lambda k: frame[k])
+    slot = {k: (order.index(k) + 0.5) * TWO_PI / m for k in range(m)}
+    members = sorted(frame[k] for k in range(9))
+
+    def interval(angle: float) -> tuple[float, float]:
+        for lo, hi in itertools.pairwise(members):
+            if lo < angle <= hi:
+                return lo, hi
+        return members[-1] - TWO_PI, members[0]  # the gap across 0
+
+    def unwrap(angle: float, lo: float) -> float:
+        return angle - TWO_PI if angle > lo + TWO_PI else angle
+
+    expected = {}
+    for k in range(9, m):
+        lo, hi = interval(slot[k])
+        mates = sorted(unwrap(slot[j], lo) for j in range(9, m) if interval(slot[j]) == (lo, hi))
+        expected[k] = lo + (mates.index(unwrap(slot[k], lo)) + 1) * (hi - lo) / (len(mates) + 1)
+    goals = []
+    for k in range(9, m):
+        agent = Flocking(params)
+        agent.observe(0.0, np.c_[np.delete(points, k, axis=0) - points[k], np.zeros(m - 1)])
+        gx, gy = agent.rim_goal(points[k], centre, radius)
+        goal = (math.atan2(gy - centre[1], gx - centre[0]) - beta + math.pi) % TWO_PI
+        assert goal == pytest.approx(expected[k] % TWO_PI, abs=1e-9)
+        goals.append(goal)
+    apart = np.abs((np.array(goals)[:, None] - np.array(members)[None] + math.pi) % TWO_PI - math.pi)
+    assert apart.min() > 0.2 * TWO_PI / m
+    # Without ring members (nobody within the arrival radius) the goals are the plain rank slots'.
+    outside = points[9:]
+    for k in range(14):
+        goals_by_rule = []
+        for rule in (params, replace(params, rim_gap=False)):
+            agent = Flocking(rule)
+            agent.observe(0.0, np.c_[np.delete(outside, k, axis=0) - outside[k], np.zeros(13)])
+            goals_by_rule.append(agent.rim_goal(outside[k], centre, radius))
+        assert goals_by_rule[0] == goals_by_rule[1]
+
+
+def test_closing_limit_never_closes_a_gap_below_the_floor() -> None:
+    """Ring kinematics φ̇_i = ω_i of 30 Defenders crowded into part of the circle (start gaps 0.3–1.5 floors)
+    under the normalized phase law near its bound (κ = 4). With the limit ḋ ≥ −2 max(0, d − floor)/τ for
+    every gap d (both ends are limited relative to the same ω_d), so gaps above the floor stay above it and
+    those below it never shrink (dt ≪ τ); the crowd still spreads. The plain law closes gaps from above
+    the floor to below it."""
+    rng = np.random.default_rng(21)
+    n, r, dt = 30, 2.39, 0.01
+    base = replace(EncirclementParams(), r_min=r, kappa=4.0, omega_max=0.3, closing_floor=0.3)
+    floor = base.closing_floor / r
+    start = np.cumsum(rng.uniform(0.3, 1.5, n) * floor)
+    k_phi = base.kappa * (TWO_PI / n) ** 2
+    start_gaps = (np.roll(start, -1) - start) % TWO_PI
+    results = {}
+    for limit in (0.0, 0.5):
+        params = replace(base, closing_time=limit)
+        phases = start.copy()
+        gaps = start_gaps
+        lowest = start_gaps.copy()
+        for _ in range(1000):
+            behind = np.roll(gaps, 1)
+            omega = np.empty(n)
+            for i in range(n):
+                own = np.array([r * math.cos(phases[i]), r * math.sin(phases[i]), 0.0])
+                cmd = encircle(own, np.zeros(3), np.zeros(2), (float(gaps[i]), float(behind[i])), params, dt, 0.0,
+                               n_defenders=n)
+                omega[i] = cmd.omega
+                if limit == 0.0:
+                    assert cmd.omega == phase_law(0.0, (float(gaps[i]), float(behind[i])), k_phi, 0.3, 0.05)
+            phases = phases + omega * dt
+            gaps = (np.roll(phases, -1) - phases) % TWO_PI  # ahead (counter-clockwise)
+            lowest = np.minimum(lowest, gaps)
+        results[limit] = (lowest, float(np.std(gaps)))
+    lowest, spread = results[0.5]
+    assert np.all(lowest >= np.minimum(start_gaps, floor) * (1.0 - 1e-9))
+    assert np.any((start_gaps > floor) & (results[0.0][0] < floor))  # the plain law crosses the floor
+    assert spread < 0.5 * float(np.std(start_gaps))
+    # The collapse (a radius override) is not limited: its angles stay, the floor in metres would not.
+    own = np.array([1.0, 0.0, 0.0])
+    squeezed = encircle(own, np.zeros(3), np.zeros(2), (0.01, 0.5), replace(base, closing_time=0.5), dt, 0.0,
+                        radius=1.0, n_defenders=n)
+    assert squeezed.omega == phase_law(0.0, (0.01, 0.5), k_phi, 0.3, 0.05)
+
+
 # ---------------------------------------------------------------- short headless runs
 @pytest.mark.parametrize(("n", "seconds"), [(10, 20.0), (30, 20.0), (100, 12.0)])
 def test_a_swarm_spreads_stably_without_collisions(n: int, seconds: float) -> None:
@@ -338,9 +440,11 @@ def test_a_swarm_spreads_stably_without_collisions(n: int, seconds: float) -> No
 
 
 def test_the_unnormalized_paper_gain_breaks_a_thirty_swarm_up() -> None:
-    """κ = 2.1/(2π/30)² ≈ 48 is ten times the closed-loop bound; the rule's κ = 1 holds the formation."""
+    """κ = 2.1/(2π/30)² ≈ 48 is ten times the closed-loop bound; the rule's κ = 1 holds the formation.
+    The plain phase law: the closing limit (on in the swarm scenarios) bounds the unstable law's swings."""
     seconds = 15.0
-    overrides: dict[str, object] = {"intruder.enabled": False, "duration_s": seconds}
+    overrides: dict[str, object] = {"intruder.enabled": False, "duration_s": seconds,
+                                    "defender.encirclement.closing_time": 0.0}
     errors = {}
     for kappa in (1.0, 2.1 / (TWO_PI / 30) ** 2):
         log = run(load_scenario("swarm-30", {**overrides, "scaling.kappa": kappa}), 1003).log

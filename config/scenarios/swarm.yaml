@@ -14,10 +14,12 @@ defender:
     approach_limit: 0.2   # m: close in on the circle at ~0.4 m/s so the phase law can spread first
     separation: 0.7       # m: waypoint pushed off neighbours nearer than this (the phase law sees angles)
     join_clearance: 0.45  # m: a newcomer waits this far above a Defender already on the circle beneath it
+    closing_time: 0.5     # s: the phase law closes a gap at most at (gap − 0.3 m/r)/this beyond ω_d (crowds)
   phase_filter:
     radial_band: 0.95     # m: neighbours on the circle only (not those still flying round outside it)
   flocking:
     rim_rank: true        # spread round Target 2 by rank, held outside the arrival radius until in place
+    rim_gap: true         # ... the rank slots of newcomers moved into the ring's free gaps (no join next to a member)
   neutralization:
     # m/s (paper 0.25): the collapse from r_min takes r_min/shrink_rate, the red zone grows with it; the
     # Defenders still have speed for it (ω_d r ≈ 0.33 m/s + Target 2's 0.3 m/s + this). Tuning seeds

@@ -138,6 +138,21 @@ def phase_law(omega_d: float, gaps: tuple[float, float] | None, k_phi: float, om
     return max(-omega_max, min(omega_max, omega))
 
 
+def closing_limit(omega: float, omega_d: float, gaps: tuple[float, float], floor: float, time: float) -> float:
+    """ω (rad/s) limited so that this Defender closes neither gap faster than it leaves room for.
+
+    gaps: (d_ahead, d_behind), rad; floor: the gap kept, rad; time: s. Relative to ω_d (the rate the
+    neighbours turn at too), ω − ω_d ≤ max(0, d_ahead − floor)/time and ≥ −max(0, d_behind − floor)/time.
+    The 1/d phase law pushes hardest from the nearer side, so in a crowd (the ring filling round Target 2, the
+    first formation) a Defender squeezed from behind ran at ω_max into the one ahead; with the limit it
+    stops a floor short of it and the gaps even out as the crowd spreads.
+    """
+    d_ahead, d_behind = gaps
+    high = omega_d + max(0.0, d_ahead - floor) / time
+    low = omega_d - max(0.0, d_behind - floor) / time
+    return min(max(omega, low), high)
+
+
 def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: Vector,
              gaps: tuple[float, float] | None, params: EncirclementParams, dt: float, height: float,
              radius: float | None = None, n_defenders: int | None = None,
@@ -166,7 +181,8 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
       ``phase_servo_limit`` of the measured phase, the closed-loop placement of SPEC §5.1.
     * ω_d = max(k_ω ‖v_t‖ / r, ω_min) with r the un-stretched radius (``radius`` or r_min): the
       stretch needs ω_i, which needs ω_d, and is at most k_r ‖v_t‖ Δt (0.054 m with the paper's gains).
-    * ω_i from :func:`phase_law`.
+    * ω_i from :func:`phase_law`, with ``closing_time`` > 0 (and gaps, no ``radius`` override) bounded by
+      :func:`closing_limit` with the floor ``closing_floor``/r_min rad.
     * r_i = r_min + max(0, k_r d_r cos α), d_r = ‖v_t‖ Δt, α between the next radial unit vector
       u = [cos(φ_b + ω_i Δt), sin(φ_b + ω_i Δt)] and v_t, i.e. d_r cos α = Δt (u · v_t).
     * Placement radius ρ = r_i, or, with ``approach_limit`` a > 0 (and no ``radius`` override),
@@ -196,6 +212,8 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         spacing = TWO_PI / n_defenders
         k_phi = params.kappa * spacing * spacing
     omega = phase_law(omega_d, gaps, k_phi, params.omega_max, gap_guard)
+    if params.closing_time > 0.0 and gaps is not None and radius is None:
+        omega = closing_limit(omega, omega_d, gaps, params.closing_floor / base_radius, params.closing_time)
     base = phase
     if reference_phase is not None:
         if not math.isfinite(reference_phase):

@@ -64,6 +64,10 @@ Decisions (ours, beyond the paper):
   member (a quarter of them within 0.18 m), descended next to it at the approach speed and squeezed it
   against its neighbour (swarm-100, tuning seeds 1000–1001: pairs down to 0.25 m in Phase 2; evaluation
   seeds 0–19: 3 collision events).
+  With ``rim_gap`` (:func:`_gap_slot`) a newcomer's rank slot is moved into the free gap of the ring (the
+  Defenders already within the arrival radius) that the slot falls in, the newcomers of one gap spread
+  evenly inside it: it no longer comes down a fraction of a gap from a ring member. (The remaining Phase-2
+  squeezes were the phase law's: see ``encirclement.closing_time``.)
 * **Association cost.** Beyond a few neighbours the scan-to-scan matching sweeps points sorted by x
   instead of building the k × k distance matrix (O(k log k): 100 Defenders 51 µs per scan instead of 300).
 
@@ -423,13 +427,20 @@ class Flocking:
                 my = dy + float(offsets[:, 1].sum()) / (count + 1)
                 self._rank_bearing = math.atan2(my, mx) if mx * mx + my * my > 1e-12 else own_bearing
             own = (own_bearing - self._rank_bearing + math.pi) % math.tau  # in [0, 2π), counted from β − π
-            others = (np.arctan2(offsets[:, 1] + dy, offsets[:, 0] + dx) - self._rank_bearing + math.pi) % math.tau
-            self._rank = (self._stamp, int(np.count_nonzero(others < own)), count + 1)
+            cx, cy = offsets[:, 0] + dx, offsets[:, 1] + dy
+            others = (np.arctan2(cy, cx) - self._rank_bearing + math.pi) % math.tau
+            rank = int(np.count_nonzero(others < own))
+            width = math.tau / (count + 1)
+            slot, span = (rank + 0.5) * width, width
+            if self.params.rim_gap:
+                ring = cx * cx + cy * cy < (self.params.arrival_factor * self._rank_radius) ** 2
+                if ring.any():
+                    slot, span = _gap_slot(others, ring, rank, width)
+            self._rank = (self._stamp, slot, span)
         assert self._rank_bearing is not None
-        _, rank, seen = self._rank
+        _, slot, span = self._rank
         own = (own_bearing - self._rank_bearing + math.pi) % math.tau
-        width = math.tau / seen
-        return ((rank + 0.5) * width - own + math.pi) % math.tau - math.pi, width
+        return (slot - own + math.pi) % math.tau - math.pi, span
 
     def _offset_array_now(self) -> Vector:
         """(k, 2) horizontal relative positions (m, ``odom``) of the latest scan's neighbours, propagated to now."""
@@ -532,6 +543,40 @@ def _float_rows(positions: Vector, velocities: Vector, known: NDArray[np.bool_]
     """(px, py, vx, vy, known) per neighbour as plain floats (the scalar per-tick paths)."""
     return [(px, py, vx, vy, flag) for (px, py, vx, vy), flag in
             zip(np.hstack((positions, velocities)).tolist(), known.tolist(), strict=True)]
+
+
+def _gap_slot(others: Vector, ring: NDArray[np.bool_], rank: int, width: float) -> tuple[float, float]:
+    """A newcomer's slot (rad, counted like ``others``) inside the ring's free gap its rank slot falls in,
+    and the spacing there (rad).
+
+    others: (k,) bearings of the seen Defenders in [0, 2π), counted from β − π; ring: (k,) which of them are
+    on the ring (at least one). rank: the own rank among all k + 1, whose rank slots are (rank + ½) width.
+    The newcomers' rank slots (every Defender not on the ring, this one included) are sorted into the gaps
+    between consecutive ring bearings (order kept); the m newcomers of a gap from bearing a to b go to
+    a + (i + 1)(b − a)/(m + 1), i their order in it, so with one newcomer the middle of the gap.
+    """
+    members = np.sort(others[ring])
+    # Rank slots of the newcomers: the own rank among the k + 1, the others' ranks from the sorted bearings.
+    order = np.argsort(others, kind="stable")
+    ranks = np.empty(others.shape[0], dtype=np.intp)
+    ranks[order] = np.arange(others.shape[0])
+    ranks += ranks >= rank  # this Defender sits at ``rank`` in the order of all k + 1
+    slots = (ranks[~ring] + 0.5) * width
+    own_slot = (rank + 0.5) * width
+    # Gap g lies between members[g − 1] and members[g]; gap 0 wraps round from the last member to the first.
+    last = members.shape[0]
+    gaps = np.searchsorted(members, slots) % last
+    gap = int(np.searchsorted(members, own_slot)) % last
+    start = float(members[gap - 1]) - (math.tau if gap == 0 else 0.0)
+    end = float(members[gap])
+    same = slots[gaps == gap]
+    if gap == 0:
+        # Unwrap into (start, end): slots past the last member count from below the first.
+        same = np.where(same > end, same - math.tau, same)
+        own_slot = own_slot - math.tau if own_slot > end else own_slot
+    index = int(np.count_nonzero(same < own_slot))
+    spacing = (end - start) / (same.shape[0] + 2)
+    return (start + (index + 1) * spacing) % math.tau, spacing
 
 
 def _leash(x: float, y: float, z: float, vx: float, vy: float, vz: float, limit: float) -> tuple[float, float, float]:

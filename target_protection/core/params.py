@@ -191,6 +191,10 @@ class EncirclementParams:
     # m: while joining the circle from outside, the placement radius keeps this far from every seen Defender
     # nearer the target (radially inside by > half of it), so a newcomer waits above an occupied spot (0 = off)
     join_clearance: float = 0.0
+    # s: the phase law may close a gap to a neighbour (ahead or behind) at most at (gap − closing_floor/r)/this
+    # beyond ω_d, so a Defender pushed from one side slows before it meets the other (0 = off)
+    closing_time: float = 0.0
+    closing_floor: float = 0.3  # m of arc kept by the closing limit
     height_over_ground: float = 0.5  # h above ẑ_g of Target 1
     height_over_intruder: float = 0.0  # h above Target 2's estimated altitude
 
@@ -207,6 +211,8 @@ class EncirclementParams:
         require_non_negative("approach_limit", self.approach_limit)
         require_non_negative("separation", self.separation)
         require_non_negative("join_clearance", self.join_clearance)
+        require_non_negative("closing_time", self.closing_time)
+        require_non_negative("closing_floor", self.closing_floor)
         if self.omega_min > self.omega_max:
             raise ParameterError("omega_min", "must be <= omega_max")
         require_non_negative("height_over_ground", self.height_over_ground)
@@ -247,6 +253,10 @@ class FlockingParams:
     # ... whose slots turn at rim_rank_turn_gain·‖v_goal‖/r: with k_ω (encirclement) they keep up with the
     # Defenders already encircling the goal, which turn at ω_d = k_ω ‖v_t‖/r
     rim_rank_turn_gain: float = 1.1
+    # ... and, with rim_gap, a newcomer's slot is moved into the free gap of the ring its rank slot falls in:
+    # the newcomers of one gap spread evenly inside it (Defenders already within the arrival radius of the
+    # goal are the ring), so none descends next to a ring member
+    rim_gap: bool = False
 
     def validate(self) -> None:
         for key in ("spacing", "sigma_epsilon", "action_a", "action_b", "c1_alpha", "c2_alpha",
@@ -262,6 +272,7 @@ class FlockingParams:
         require_non_negative("response_time", self.response_time)
         require_range("rim_max_turn", self.rim_max_turn, 0.0, math.pi)
         require_bool("rim_rank", self.rim_rank)
+        require_bool("rim_gap", self.rim_gap)
         require_non_negative("rim_rank_turn_gain", self.rim_rank_turn_gain)
 
 
