@@ -208,14 +208,15 @@ class Flocking:
         self._stamp = -math.inf
         # Neighbours of the latest scan: horizontal relative positions at its stamp (k, 2), m; their
         # velocities in odom (k, 2), m/s; whether the velocity is known (k,). ``_rows`` mirrors them as floats
-        # (empty when there are more than SCALAR_MAX_NEIGHBOURS); ``_near`` holds those the α-terms can reach
-        # before the next scan (arrays and, when few, ``_near_rows`` floats for the scalar path).
+        # (empty when there are more than SCALAR_MAX_NEIGHBOURS); ``_near_rows`` holds those the α-terms can
+        # reach before the next scan as floats for the scalar path, and, beyond that many, ``_near`` as arrays.
         self._positions = np.zeros((0, 2))
         self._velocities = np.zeros((0, 2))
         self._known = np.zeros(0, dtype=bool)
         self._rows: list[tuple[float, float, float, float, bool]] = []
         self._near: tuple[Vector, Vector, NDArray[np.bool_]] = (self._positions, self._velocities, self._known)
         self._near_rows: list[tuple[float, float, float, float, bool]] = []
+        self._near_scalar = True  # the α-terms run on ``_near_rows`` (``_near`` is then not kept up to date)
         self._near_reach2 = (math.sqrt(self.lattice.range_squared) + 2.0 * params.max_speed * MAX_SCAN_GAP_S) ** 2
         self._push: tuple[float, float, float] | None = None  # (distance, push x, push y) of the latest scan
         self._floor: tuple[float, float] | None = None  # (clearance, floor radius) of the latest scan
@@ -260,8 +261,8 @@ class Flocking:
             self.counters.add("out_of_order")
             return
         points = np.asarray(neighbours_rel, dtype=float).reshape(-1, 3)
-        finite = np.isfinite(points).all(axis=1)
-        if not finite.all():
+        if not np.isfinite(points).all():
+            finite = np.isfinite(points).all(axis=1)
             self.counters.add("non_finite", int(np.count_nonzero(~finite)))
             points = points[finite]
         measured = np.ascontiguousarray(points[:, :2])
@@ -466,8 +467,7 @@ class Flocking:
         """
         p = self.params
         vx, vy, vz = float(own_velocity[0]), float(own_velocity[1]), float(own_velocity[2])
-        scalar = self._near[0].shape[0] <= SCALAR_MAX_NEIGHBOURS
-        ax, ay = self._alpha_scalar(vx, vy) if scalar else self._alpha_vector(vx, vy)
+        ax, ay = self._alpha_scalar(vx, vy) if self._near_scalar else self._alpha_vector(vx, vy)
         # γ-agent feedback, q_i − q_r = −goal_rel.
         ex, ey, ez = -float(goal_rel[0]), -float(goal_rel[1]), -float(goal_rel[2])
         pull = p.c1_gamma / math.sqrt(1.0 + ex * ex + ey * ey + ez * ez)
@@ -496,10 +496,17 @@ class Flocking:
         (scans further apart are not associated), so the per-tick α-terms need look at no other and cost
         O(neighbours nearby), not O(n)."""
         q = self._positions
-        self._rows = _float_rows(q, self._velocities, self._known) if q.shape[0] <= SCALAR_MAX_NEIGHBOURS else []
+        if q.shape[0] <= SCALAR_MAX_NEIGHBOURS:  # few: the near ones are picked from the float rows
+            self._rows = _float_rows(q, self._velocities, self._known)
+            reach2 = self._near_reach2
+            self._near_rows = [row for row in self._rows if row[0] * row[0] + row[1] * row[1] < reach2]
+            self._near_scalar = True
+            return
+        self._rows = []
         near = np.einsum("ij,ij->i", q, q) < self._near_reach2
         self._near = (q[near], self._velocities[near], self._known[near])
-        self._near_rows = _float_rows(*self._near) if np.count_nonzero(near) <= SCALAR_MAX_NEIGHBOURS else []
+        self._near_scalar = int(np.count_nonzero(near)) <= SCALAR_MAX_NEIGHBOURS
+        self._near_rows = _float_rows(*self._near) if self._near_scalar else []
 
     def _alpha_scalar(self, vx: float, vy: float) -> tuple[float, float]:
         """α-terms on plain floats (few neighbours), positions propagated to now; m/s²."""
@@ -541,8 +548,8 @@ class Flocking:
 def _float_rows(positions: Vector, velocities: Vector, known: NDArray[np.bool_]
                 ) -> list[tuple[float, float, float, float, bool]]:
     """(px, py, vx, vy, known) per neighbour as plain floats (the scalar per-tick paths)."""
-    return [(px, py, vx, vy, flag) for (px, py, vx, vy), flag in
-            zip(np.hstack((positions, velocities)).tolist(), known.tolist(), strict=True)]
+    return [(px, py, vx, vy, flag) for (px, py), (vx, vy), flag in
+            zip(positions.tolist(), velocities.tolist(), known.tolist(), strict=True)]
 
 
 def _gap_slot(others: Vector, ring: NDArray[np.bool_], rank: int, width: float) -> tuple[float, float]:
