@@ -611,7 +611,8 @@ def test_latency_jitter_spreads_deliveries() -> None:
 
 @pytest.mark.parametrize(("key", "value"), [("range_m", 1.2), ("horizontal_fov", math.pi / 2)])
 def test_range_and_field_of_view_limit_what_is_seen(key: str, value: float) -> None:
-    w = world(3, "paper-noiseless", intruder__attack_start_s=1.0, **{f"sensors__{key}": value})
+    told = {"defender__yaw__field_of_view": value} if key == "horizontal_fov" else {}  # the Defenders know it
+    w = world(3, "paper-noiseless", intruder__attack_start_s=1.0, **{f"sensors__{key}": value}, **told)
     seen = expected = 0
 
     def check(w: World) -> None:
