@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import inspect
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import get_type_hints
 
@@ -84,6 +85,38 @@ def test_commands_follow_a_moved_odometry_frame() -> None:
     assert original.phase is Phase.PHASE1
 
 
+def test_a_runtime_change_acts_as_if_the_brain_had_started_with_it() -> None:
+    """reconfigure() with a new k_φ gives exactly the commands of a brain built with it (derived state, such
+    as the gain the gap filter predicts the neighbours' phase law with, follows the parameters)."""
+    scenario = load_scenario("paper")
+    changed = replace(scenario.defender, encirclement=replace(scenario.defender.encirclement, k_phi=1.2))
+    world = World(scenario, seed=1)
+    brains = {name: DefenderBrain(changed) for name in world.defender_names}
+    shadow = DefenderBrain(scenario.defender)
+    shadow.reconfigure(changed)
+    name = world.defender_names[0]
+    with_two_neighbours = 0
+    for _ in range(1500):  # 15 s: takeoff and encirclement of Target 1
+        commands = {}
+        for other, brain in brains.items():
+            brain.on_odometry(world.odometry(other))
+            for scan in world.scans(other):
+                brain.on_scan(scan)
+            command = brain.step(world.t)
+            if command is not None:
+                commands[other] = command
+        shadow.on_odometry(world.odometry(name))
+        for scan in world.scans(name):
+            shadow.on_scan(scan)
+        mirrored = shadow.step(world.t)
+        assert (mirrored is None) == (name not in commands)
+        if mirrored is not None:
+            np.testing.assert_array_equal(mirrored.position, commands[name].position)
+        with_two_neighbours += shadow.gap_filter.n_neighbours == 2
+        world.step(commands)
+    assert with_two_neighbours > 500
+
+
 def test_bad_inputs_are_counted_not_used() -> None:
     brain = DefenderBrain(DefenderParams())
     eye = np.eye(3)
@@ -120,7 +153,6 @@ def test_a_late_target2_scan_does_not_make_the_last_sighting_older() -> None:
 
 
 def test_invalid_parameters_are_refused() -> None:
-    from dataclasses import replace
 
     from target_protection.core.validation import ParameterError
 

@@ -73,6 +73,15 @@ class Telemetry:
     omega: float  # commanded angular rate around the target, rad/s (NaN outside encirclement)
 
 
+def _neighbour_law_gain(params: DefenderParams) -> float:
+    """k_φ (rad²/s) the leader and follower run their phase law with, for the gap filter's prediction of it
+    (two neighbours: n = 3). 0 with a radial band (large swarms): two friendlies in the band need not be all."""
+    enc = params.encirclement
+    if params.phase_filter.radial_band > 0.0:
+        return 0.0
+    return enc.kappa * (2.0 * math.pi / 3.0) ** 2 if enc.kappa > 0.0 else enc.k_phi
+
+
 class DefenderBrain:
     """Estimation, control and mission logic of one Defender (no ROS, no clock, no world frame)."""
 
@@ -82,11 +91,7 @@ class DefenderBrain:
         self.ground = TargetLIEKF(params.target_ground)
         self.intruder = TargetLIEKF(params.target_aerial)
         self.gap_filter = PhaseGapFilter(params.phase_filter)
-        enc = params.encirclement
-        # k_φ the leader and follower run their phase law with, for the gap filter's prediction of it (two
-        # neighbours: n = 3). Not with a radial band (large swarms): two friendlies in the band need not be all.
-        self._neighbour_law_gain = 0.0 if params.phase_filter.radial_band > 0.0 else (
-            enc.kappa * (2.0 * math.pi / 3.0) ** 2 if enc.kappa > 0.0 else enc.k_phi)
+        self._neighbour_law_gain = _neighbour_law_gain(params)
         self.flocking = Flocking(params.flocking)
         self.mission = PhaseManager(params.mission, params.encirclement.r_min, params.flocking.arrival_factor)
         self.counters = Counters()
@@ -276,6 +281,7 @@ class DefenderBrain:
                 raise ParameterError(section.name, "fixed at startup (restart the Defender to change it)")
         self.params = params
         self.mission.arrival_radius = params.flocking.arrival_factor * params.encirclement.r_min
+        self._neighbour_law_gain = _neighbour_law_gain(params)
 
     # ------------------------------------------------------------------ internals
     def _pose_at(self, stamp: float) -> Odometry | None:
