@@ -178,12 +178,13 @@ class DefenderBrain:
             self.last_ground_update = self.ground.update(scan.stamp, ground_rel + p, N)
         # Only a report the Target 2 track accepted (its first fix, or one inside its χ² gate) is evidence
         # for the mission: a fake that disagrees with the track never counts toward detection.
-        intruder_measured = None if intruder_rel is None else intruder_rel + p
-        if intruder_measured is not None and not self.intruder.update(scan.stamp, intruder_measured, N).accepted:
-            intruder_measured = None
-        if intruder_measured is not None:
-            seen = self._last_intruder_seen  # a late scan must not make the last sighting older
-            self._last_intruder_seen = scan.stamp if seen is None else max(seen, scan.stamp)
+        intruder_measured = None
+        if intruder_rel is not None:
+            measured = intruder_rel + p
+            if self.intruder.update(scan.stamp, measured, N).accepted:
+                intruder_measured = measured
+                seen = self._last_intruder_seen  # a late scan must not make the last sighting older
+                self._last_intruder_seen = scan.stamp if seen is None else max(seen, scan.stamp)
 
         encircled = _ENCIRCLED.get(self.mission.phase)
         centre_rel = ground_rel if encircled == "ground" else intruder_rel if encircled == "intruder" else None
