@@ -414,7 +414,9 @@ class PhaseGapFilter:
         missing = self._missing
         if (law_gain > 0.0 and limit > 0.0 and self.n_neighbours == 2 and missing[0] <= _LAW_MISSING_SCANS
                 and missing[1] <= _LAW_MISSING_SCANS):
-            # Clamped as :attr:`gaps` (conditional expressions: min/max calls cost ~3× as much per tick).
+            # encirclement.phase_law's correction for each neighbour, inlined: calling it twice costs 1.4 µs
+            # per tick (0.65 → 2.08 µs per predict), 3 % of the tick. Clamped as :attr:`gaps` (conditional
+            # expressions: min/max calls cost ~3× as much per tick).
             low, high = self._guard, TWO_PI - self._guard
             d_ahead, d_behind = self._da, self._db
             d_ahead = low if d_ahead < low else high if d_ahead > high else d_ahead
