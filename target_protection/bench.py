@@ -1,9 +1,11 @@
 """``target-protection bench``: what the core and the headless simulator cost, measured here.
 
 Micro-benchmarks time the filters on realistic inputs with :mod:`timeit` (best of 5 repeats, per
-call). ``defender_step_us`` is one Defender's whole 100 Hz tick (odometry, any scan, predict,
-decide, command) over every tick of a headless paper run, update ticks included; the real-time
-factor ``realtime_factor["3"]`` comes from a separate untimed run of the same scenario and seed.
+call): ``liekf_update_us`` on a driving target (Φ, Q_d recomputed at every update, as in the runs),
+``liekf_update_held_us`` on a standing one (the hold's track, with its motion test's line fit).
+``defender_step_us`` is one Defender's whole 100 Hz tick (odometry, any scan, predict, decide, command)
+over every tick of a headless paper run, update ticks included; the real-time factor
+``realtime_factor["3"]`` comes from a separate untimed run of the same scenario and seed.
 
 Scale: ``defender_step_us_at[n]`` (and its median, ``defender_step_p50_us_at``) is the same tick over
 the first :data:`SCALE_WINDOW_S` of the ``swarm`` scenario sized for n (``swarm-N``: start-up, Phase 1,
@@ -32,11 +34,45 @@ def _per_call_us(statement: Any, number: int) -> float:
     return min(timeit.repeat(statement, number=number, repeat=5)) / number * 1e6
 
 
-def _filter_timings(params: DefenderParams) -> dict[str, float]:
+DRIVE_SPEED_M_S = 0.25  # the driving target of the update timing: a circle at this speed ...
+DRIVE_YAW_RATE = 0.3  # rad/s ... and yaw rate (within Target 1's teleop commands)
+
+
+def _update_us(params: DefenderParams, speed: float, yaw_rate: float, calls: int) -> float:
+    """µs per 10 Hz scan (LIEKF predict to the stamp + update) on a target driving a circle at ``speed`` m/s
+    and ``yaw_rate`` rad/s (0, 0: standing, the held track), fixes with σ = 0.02 m drawn along the true path
+    beforehand (every timed call takes the next one, so the track stays consistent)."""
     rng = np.random.default_rng(0)
-    liekf = TargetLIEKF(params.target_ground)
+    total = calls * 5 + 64  # timeit.repeat's 5 rounds, and the warm-up before them
+    t = 0.1 * np.arange(total)
+    heading = yaw_rate * t
+    if yaw_rate:
+        x, y = speed / yaw_rate * np.sin(heading), speed / yaw_rate * (1.0 - np.cos(heading))
+    else:
+        x, y = speed * t, np.zeros(total)
+    fixes = np.column_stack((1.0 + x, 0.5 + y, np.full(total, 0.2))) + rng.normal(0.0, 0.02, (total, 3))
     N = 0.02**2 * np.eye(3)
-    liekf.update(0.0, np.array([1.0, 0.5, 0.2]), N)
+    liekf = TargetLIEKF(params.target_ground)
+    index = iter(range(total))
+
+    def update() -> None:
+        k = next(index)
+        liekf.predict(t[k])
+        liekf.update(t[k], fixes[k], N)
+
+    for _ in range(64):  # past the filter's start-up (heading resolved, or the hold entered)
+        update()
+    per_call = _per_call_us(update, calls)
+    # What was timed is the path named: held or driving throughout, one track (χ² gating drops ~0.1 %).
+    counts = liekf.counters
+    if liekf.estimate().stopped != (speed == 0.0) or counts["initialized"] != 1 or counts["reinitialized"]:
+        raise RuntimeError(f"bench: the filter lost the {'standing' if speed == 0.0 else 'driving'} target")
+    return per_call
+
+
+def _filter_timings(params: DefenderParams) -> dict[str, float]:
+    liekf = TargetLIEKF(params.target_ground)
+    liekf.update(0.0, np.array([1.0, 0.5, 0.2]), 0.02**2 * np.eye(3))
     clock = {"t": 0.0}
 
     def predict() -> None:
@@ -44,14 +80,6 @@ def _filter_timings(params: DefenderParams) -> dict[str, float]:
         liekf.predict(clock["t"])
 
     predict_us = _per_call_us(predict, 20000)
-    measurements = [np.array([1.0, 0.5, 0.2]) + rng.normal(0, 0.02, 3) for _ in range(64)]
-
-    def update() -> None:
-        clock["t"] += 0.1
-        liekf.predict(clock["t"])
-        liekf.update(clock["t"], measurements[int(clock["t"] * 10) % 64], N)
-
-    update_us = _per_call_us(update, 5000) - predict_us
     gaps = PhaseGapFilter(params.phase_filter)
     target = np.array([0.5, 0.0, -0.5])
     friendlies = np.array([[0.5 + 0.5 * np.cos(a), 0.5 * np.sin(a), 0.0] for a in (2.1, 4.2)])
@@ -63,7 +91,8 @@ def _filter_timings(params: DefenderParams) -> dict[str, float]:
 
     return {
         "liekf_predict_us": predict_us,
-        "liekf_update_us": update_us,
+        "liekf_update_us": _update_us(params, DRIVE_SPEED_M_S, DRIVE_YAW_RATE, 2000) - predict_us,
+        "liekf_update_held_us": _update_us(params, 0.0, 0.0, 2000) - predict_us,
         "phase_filter_update_us": _per_call_us(gap_update, 20000),
     }
 
