@@ -191,6 +191,63 @@ def test_blended_centre_covariance_against_monte_carlo() -> None:
     assert centre is raw and std == defaults.measurement_std
 
 
+def test_each_target_has_its_own_centre_weight() -> None:
+    """Target 1's and Target 2's centres blend with their own weights (Target 2's filter error decorrelates
+    about twice as fast, so the gap filter averages it like the raw noise and needs less of the raw vector):
+    the centre is α m + (1 − α) ê with that target's α, and its error σ per axis is what gap_centre says
+    (Monte Carlo over the raw and the estimate errors, against the true target)."""
+    rng = np.random.default_rng(21)
+    params = PhaseFilterParams(raw_centre_weight=0.6, raw_centre_weight_intruder=0.15, estimate_std=0.012)
+    truth = np.array([0.3, -0.4, 0.1])
+    samples = 20000
+    for intruder, alpha in ((False, 0.6), (True, 0.15)):
+        errors = np.empty((samples, 3))
+        for index in range(samples):
+            raw = truth + rng.normal(0.0, params.measurement_std, 3)
+            estimated = truth + rng.normal(0.0, params.estimate_std, 3)
+            centre, std = gap_centre(raw, estimated, params, intruder)
+            assert centre == pytest.approx(alpha * raw + (1.0 - alpha) * estimated, abs=1e-15)
+            errors[index] = centre - truth
+        assert std == pytest.approx(math.hypot(alpha * params.measurement_std, (1.0 - alpha) * params.estimate_std))
+        assert errors.std(axis=0) == pytest.approx(np.full(3, std), rel=0.03)
+    # The defaults weigh the raw vector less around Target 2 than around Target 1 (closed loop, seeds >= 1000).
+    defaults = PhaseFilterParams()
+    assert defaults.raw_centre_weight_intruder < defaults.raw_centre_weight
+
+
+def test_a_refused_target_point_does_not_move_the_gaps() -> None:
+    """A target point the target filter's gate refused (an outlier, 1 m off) leaves the centre at the
+    estimate: the gaps stay within the noise of the true ones (brute force), where blending it in would
+    move them by tens of degrees."""
+    rng = np.random.default_rng(22)
+    target = np.array([1.0, -2.0, 0.0])
+    positions = on_circle(np.radians([10.0, 135.0, 250.0]), 0.5, target)
+    target_rel, friendlies_rel = scan(positions, target, 0)
+    truth = reference_gaps(positions, target, 0)
+    params = PhaseFilterParams()
+    errors: list[float] = []
+    blended_errors: list[float] = []
+    for _ in range(200):
+        outlier = target_rel + np.array([0.8, 0.6, 0.0])
+        estimated = target_rel + rng.normal(0.0, params.estimate_std, 3)
+        noisy = friendlies_rel + rng.normal(0.0, SIGMA, friendlies_rel.shape)
+        for refused, out in ((True, errors), (False, blended_errors)):
+            centre, std = gap_centre(outlier, estimated, params, refused=refused)
+            m = measure_gaps(centre, noisy, SIGMA, MIN_R, target_std=std)
+            assert m is not None
+            out.append(wrapped(m.z[0] - truth[0]))
+        assert std == math.hypot(params.raw_centre_weight * SIGMA, (1 - params.raw_centre_weight) * params.estimate_std)
+    centre, std = gap_centre(target_rel, estimated, params, intruder=True, refused=True)
+    np.testing.assert_array_equal(centre, estimated)
+    assert std == params.estimate_std
+    nominal = measure_gaps(target_rel, friendlies_rel, SIGMA, MIN_R, target_std=params.estimate_std)
+    assert nominal is not None
+    predicted = math.sqrt(nominal.covariance[0])
+    rms = float(np.sqrt(np.mean(np.square(errors))))
+    assert rms == pytest.approx(predicted, rel=0.15)
+    assert abs(float(np.mean(blended_errors))) > math.radians(20.0)
+
+
 def test_one_neighbour_measurement_is_one_dimensional() -> None:
     target = np.zeros(3)
     positions = on_circle(np.radians([30.0, 160.0]), 0.5, target)

@@ -178,10 +178,11 @@ class DefenderBrain:
             self.last_ground_update = self.ground.update(scan.stamp, ground_rel + p, N)
         # Only a report the Target 2 track accepted (its first fix, or one inside its χ² gate) is evidence
         # for the mission: a fake that disagrees with the track never counts toward detection.
-        intruder_measured = None
+        intruder_measured = intruder_update = None
         if intruder_rel is not None:
             measured = intruder_rel + p
-            if self.intruder.update(scan.stamp, measured, N).accepted:
+            intruder_update = self.intruder.update(scan.stamp, measured, N)
+            if intruder_update.accepted:
                 intruder_measured = measured
                 seen = self._last_intruder_seen  # a late scan must not make the last sighting older
                 self._last_intruder_seen = scan.stamp if seen is None else max(seen, scan.stamp)
@@ -196,7 +197,10 @@ class DefenderBrain:
             centre_filter = self.ground if encircled == "ground" else self.intruder
             estimated = (centre_filter.mean().position - p
                          if centre_filter.initialized and centre_filter.time == scan.stamp else None)
-            centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params)
+            # A target point far outside its filter's gate (an outlier) must not move the gaps either.
+            update = intruder_update if encircled == "intruder" else self.last_ground_update
+            refused = update is not None and update.nis > gap_params.centre_outlier_nis  # NaN: not computed
+            centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params, encircled == "intruder", refused)
             gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
                                 gap_params.radial_band, centre_std)
             if gaps is not None:

@@ -141,8 +141,15 @@ class PhaseFilterParams:
     offset_drift_std: float = 0.03  # rad/s/√s: random walk of the neighbours' common rate offset
     measurement_std: float = 0.02  # m per axis, raw relative measurements (builds R from geometry)
     # The centre the gaps are measured about: this weight on the scan's raw target vector, the rest on the
-    # target filter's position at the scan's stamp (1.0: raw only, as SPEC §4 writes; phase_gaps.gap_centre)
-    raw_centre_weight: float = 0.35
+    # target filter's position at the scan's stamp (1.0: raw only, as SPEC §4 writes; phase_gaps.gap_centre),
+    # around Target 1 and around Target 2: Target 2's filter error decorrelates twice as fast, and the gap
+    # filter averages it as it would the raw noise, so the raw vector only adds noise there
+    raw_centre_weight: float = 0.5
+    raw_centre_weight_intruder: float = 0.0
+    # A scan's target point whose NIS in its target filter exceeds this (3 dof; 30 ≈ the χ² quantile at
+    # 1 − 10⁻⁶) is an outlier and left out of the centre: the filter's 0.999 gate also refuses true points
+    # of a lagging track (NIS 17–20 in the paper scenario), for which the raw vector is the better centre
+    centre_outlier_nis: float = 30.0
     estimate_std: float = 0.019  # m per axis: the target filter's position error as the gap measurement sees it
     min_radius: float = 0.05  # m: scans with a Defender closer than this to the target give no gap update
     gap_guard: float = 0.05  # rad: gaps are kept in [gap_guard, 2π − gap_guard]
@@ -162,6 +169,8 @@ class PhaseFilterParams:
         require_positive("offset_drift_std", self.offset_drift_std)
         require_positive("measurement_std", self.measurement_std)
         require_range("raw_centre_weight", self.raw_centre_weight, 0.0, 1.0)
+        require_range("raw_centre_weight_intruder", self.raw_centre_weight_intruder, 0.0, 1.0)
+        require_positive("centre_outlier_nis", self.centre_outlier_nis)
         require_positive("estimate_std", self.estimate_std)
         require_positive("min_radius", self.min_radius)
         require_range("gap_guard", self.gap_guard, 1e-6, 0.5)

@@ -40,6 +40,23 @@ Decisions (beyond the paper):
   against the truth, the recorded closed-loop inputs): α = 1 (raw), 0 (filter only), 0.5, 0.35 gave
   Phase 1 3.45°, 3.38°, 3.30°, 3.28° and Phase 2 3.25°, 2.86°, 3.06°, 2.99°. Closed loop with
   α = 0.35 and ``rate_std`` 0.15 (seeds 1000–1019): Phase 1 3.31° → 3.13°, Phase 2 3.25° → 2.95°.
+  Session 5, with the neighbours' phase law (closed loop, seeds 1000–1039): α = 0.2, 0.35, 0.5, 0.65, 0.8 gave
+  Phase 1 3.153°, 3.091°, 3.070°, 3.074°, 3.087° but Phase 2 2.710°, 2.770°, 2.881°, 2.941°, 3.027°, so each
+  target has its own weight (``raw_centre_weight`` 0.5 about Target 1, ``raw_centre_weight_intruder`` 0.0
+  about Target 2; Phase 2 with 0.2, 0.1, 0.0: 2.759°, 2.727°, 2.704°; seeds 0–49: Phase 1 3.033° → 3.026°,
+  Phase 2 2.672° → 2.542°). Why they differ, as far as measured: Target 2's filter error decorrelates twice
+  as fast (horizontal autocorrelation 0.56 / 0.27 at 0.1 / 0.2 s, against Target 1's 0.73 / 0.53; 13.5 and
+  14.6 mm per axis, seeds 1000–1007), so the gap filter, which averages over a few scans only, averages it
+  down as it does the raw noise, which is larger (20 mm): there the raw vector only adds noise. Tried without gain: the
+  filter's *prior* at the stamp instead of its posterior (Phase 1 3.31° at α 0.35, 3.16° at 0.5: the
+  prior lacks the scan), R from the filter's actual covariance, (1 − α²)P + α²σ², P the posterior's, whose
+  cross-covariance with the scan's noise is P itself (3.093°), and shifting the gap state by the jump of the
+  filter's position at each update (3.13°). **Outliers**: a target point far outside its filter's gate
+  (NIS > ``centre_outlier_nis``, brain) is left out of the centre (α = 0 for that scan): with α = 0.5 an
+  outlying point would move the gaps by half its offset (``outliers`` scenario, Phase 1 11.5° at α 0.35,
+  14.5° at 0.5, 6.9° with the rule; seeds 1000–1009). Not every refused point: the filter's 0.999 gate also refuses
+  true points of a lagging track (NIS 17–20 in ``paper``, against 1600–8400 for the 1–2 m outliers), and
+  leaving those out too cost 0.02° in Phase 1.
 * **Prediction with carried rates** (SPEC §4 allows "carry gap rates in the state"):
   ḋ_ahead = ω_k − ω_i = ω_d + c + β_k − ω_i and ḋ_behind = ω_i − ω_j = ω_i − ω_d − c − β_j, with
   ω_i the Defender's *measured* own rate about the target (odometry velocity against the target
@@ -94,7 +111,19 @@ Decisions (beyond the paper):
   second-order rate model fitted to that oscillation, or the circumcentre of the three Defenders as a
   gap centre were all no better (the last much worse: their radii differ), and Q, R, τ, α, the gate are
   flat within ±0.03°. A run's gap RMSE follows its target-filter RMSE (2.8° at 20 mm, 3.3° at 22–23 mm):
-  the target estimate is the lever.
+  the target estimate is the lever. Session 5 (per-sample errors of closed-loop runs, seeds 1000–1039,
+  Phase 1): the error is spread evenly, not in transients: 2.8–3.2° RMS in every bin of the time since the
+  start (1–5 s after take-off included) and of the time since the last (re-)initialization, with the true
+  leader never changing, two neighbours and no missed scan throughout. It is the own Target 1 filter's
+  error: the true gap differs from the gap about the Defender's own estimate ĉ (what the prediction, with
+  ω_i about ĉ, follows) by (g_i − g_k)·(c − ĉ), 2.94° RMS, while the estimate is 1.84° from the gap about ĉ;
+  and binned by the filter's horizontal error the gap error rises from 1.9° (< 10 mm) to 4.7° (30–50 mm),
+  e.g. 3.6° at 25 mm in the second after Target 1 starts to drive. Nothing the Defender has predicts it:
+  a least-squares fit on the predicted gap rate, the rate states, the own rate's and the commanded
+  rate's deviations and the gap's deviation takes 3.07° to 3.05°; its strongest correlate is the own rate
+  error (−0.54), i.e. the target filter's velocity error. That is also why the estimate looks late (it
+  matches the true gap 80 ms earlier best, 2.86° against 3.10°: the filter's position and velocity
+  errors are correlated), not a lag of this filter.
 * **One neighbour** (one friendly seen, or n = 2): d_behind ≡ 2π − d_ahead and β_j ≡ β_k (the
   leader is the follower). The filter then runs on (d_ahead, β_k, c) alone (1-D updates with
   H = [1, 0, 0, 0, 0]) and keeps the other entries and the covariance exactly dependent.
@@ -263,16 +292,20 @@ def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: fl
     return GapMeasurement((a_k, TWO_PI - a_j), (var_ahead, cov, var_behind), count)
 
 
-def gap_centre(measured_rel: Vector, estimated_rel: Vector | None,
-               params: PhaseFilterParams) -> tuple[Vector, float]:
+def gap_centre(measured_rel: Vector, estimated_rel: Vector | None, params: PhaseFilterParams,
+               intruder: bool = False, refused: bool = False) -> tuple[Vector, float]:
     """The centre one scan's gaps are measured about, relative to the ego (m, odom orientation), and its
     σ per axis (m), for :func:`measure_gaps`'s ``target_rel`` and ``target_std`` (module doc, *Centre*).
 
     measured_rel: (3,) m, the scan's R m_it. estimated_rel: (3,) m, the target filter's position at the
     scan's stamp minus the own position there, or None (no estimate at that stamp): then the raw vector
-    alone. With α = ``raw_centre_weight``: α m + (1 − α) ê, variance α²σ² + (1 − α)² ``estimate_std``².
+    alone. intruder: the centre is Target 2 (its filter's error decorrelates faster than Target 1's).
+    refused: ``measured_rel`` is an outlier (its NIS in the target filter above ``centre_outlier_nis``): then
+    the estimate alone.
+    With α = ``raw_centre_weight`` (``raw_centre_weight_intruder`` for Target 2): α m + (1 − α) ê,
+    variance α²σ² + (1 − α)² ``estimate_std``².
     """
-    alpha = params.raw_centre_weight
+    alpha = 0.0 if refused else params.raw_centre_weight_intruder if intruder else params.raw_centre_weight
     if estimated_rel is None or alpha >= 1.0:
         return measured_rel, params.measurement_std
     beta = 1.0 - alpha
