@@ -12,7 +12,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from target_protection.analysis.metrics import count_collisions, formation_error_series, phase1_spacing_time
+from target_protection.analysis.metrics import (
+    count_collisions,
+    formation_error_series,
+    pairwise_min_distance,
+    phase1_spacing_time,
+)
+from target_protection.analysis.runlog import PHASE_CODE
 from target_protection.core import flocking as flocking_module
 from target_protection.core.encirclement import encircle, phase_law, stable_k_phi_bound, stable_kappa
 from target_protection.core.flocking import Flocking, _greedy_pairs
@@ -45,7 +51,7 @@ def test_paper_is_not_scaled_and_swarm_n_derives_everything_from_n() -> None:
     for n in (10, 30, 100):
         s = load_scenario(f"swarm-{n}")
         enc, gaps, mission = s.defender.encirclement, s.defender.phase_filter, s.defender.mission
-        r = ring_radius(n, s.scaling.spacing_m, paper.defender.encirclement.r_min)
+        r = ring_radius(n, s.scaling.spacing_m + s.scaling.spacing_margin_m, paper.defender.encirclement.r_min)
         assert s.n_defenders == n and enc.r_min == pytest.approx(r)
         assert enc.k_phi == pytest.approx(s.scaling.kappa * (TWO_PI / n) ** 2)
         # Angles that stand for lengths keep their length in metres on the bigger circle.
@@ -103,9 +109,9 @@ def test_red_zone_covers_the_longer_collapse_and_yellow_zone_the_longer_flight()
 def test_any_n_by_parameter_rescales_and_bad_rules_are_refused() -> None:
     fifty = load_scenario("swarm-10", {"n_defenders": 50})
     assert fifty.n_defenders == 50
-    assert fifty.defender.encirclement.r_min == pytest.approx(ring_radius(50, 0.5, 0.5))
+    assert fifty.defender.encirclement.r_min == pytest.approx(ring_radius(50, 0.5 + 0.1, 0.5))  # swarm.yaml's margin
     assert fifty == replace(load_scenario("swarm-100", {"n_defenders": 50}), name="swarm-10")  # one rule
-    wide = load_scenario("swarm-30", {"scaling.spacing_m": 0.75})
+    wide = load_scenario("swarm-30", {"scaling.spacing_m": 0.75, "scaling.spacing_margin_m": 0.0})
     assert wide.defender.encirclement.r_min == pytest.approx(0.75 / (2.0 * math.sin(math.pi / 30)))
     # The margin sizes the circle for equal gaps d_min + margin apart, the layout keeps d_min.
     margin = load_scenario("swarm-30", {"scaling.spacing_margin_m": 0.25})
@@ -207,7 +213,9 @@ def test_rank_goals_spread_a_one_sided_swarm_evenly_in_order() -> None:
         agent = Flocking(params)
         agent.observe(0.0, np.c_[np.delete(points, i, axis=0) - points[i], np.zeros(m - 1)])
         dx, dy = points[i] - centre
-        turn, width = agent._rank_turn(float(dx), float(dy), math.atan2(dy, dx))
+        rank = agent._rank_turn(float(dx), float(dy), math.atan2(dy, dx))
+        assert rank is not None
+        turn, width = rank
         assert width == pytest.approx(TWO_PI / m)
         assert agent._rank_bearing == pytest.approx(beta)
         slots.append(bearings[i] + turn)
@@ -235,7 +243,9 @@ def test_rank_goal_holds_off_the_arrival_radius_until_the_slot_and_turns_with_th
     before = agent._rank_bearing
     assert before is not None
     agent.command(0.01, np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([0.3, 0.4, 0.0]))
-    assert agent._rank_bearing - before == pytest.approx(params.rim_rank_turn_gain * 0.5 / radius * 0.01)
+    after = agent._rank_bearing
+    assert after is not None
+    assert after - before == pytest.approx(params.rim_rank_turn_gain * 0.5 / radius * 0.01)
 
 
 def test_radial_band_ignores_friendlies_off_the_own_circle() -> None:
@@ -437,6 +447,28 @@ def test_a_swarm_spreads_stably_without_collisions(n: int, seconds: float) -> No
     error = formation_error_series(log, Phase.PHASE1)
     assert np.nanmax(error[log.t > seconds - 2.0]) < 5.0  # degrees, the issue's tolerance
     assert np.isfinite(error[-1])
+
+
+# Session 4's swarm.yaml: no spacing margin, the faster approach and the shorter push.
+SESSION4_SPACING: dict[str, object] = {"scaling.spacing_margin_m": 0.0, "defender.encirclement.approach_limit": 0.2,
+                                       "defender.encirclement.separation": 0.7}
+
+
+@pytest.mark.parametrize(("n", "seed", "seconds"), [(10, 1005, 8.0), (30, 1000, 8.0)])
+def test_phase1_neighbours_stay_d_min_apart_through_the_first_formation(n: int, seed: int, seconds: float) -> None:
+    """SPEC §5.1's d_min = 0.5 m between true positions (3D) whenever the whole swarm is in PHASE1: from the
+    take-off spreading through the first formation onto the ring. Session 4's settings put these runs' pairs
+    0.44 / 0.45 m apart (Defenders spawned beyond the circle at a small angular gap descend onto it before the
+    phase law has spread them, and the equal spacing is d_min itself)."""
+    overrides: dict[str, object] = {"intruder.enabled": False, "duration_s": seconds}
+    closest = {}
+    for label, extra in (("now", {}), ("session 4", SESSION4_SPACING)):
+        log = run(load_scenario(f"swarm-{n}", {**overrides, **extra}), seed).log
+        in_phase1 = log.phase == PHASE_CODE[Phase.PHASE1]
+        swarm = np.all(in_phase1, axis=1)
+        assert swarm.sum() * log.dt > seconds - 2.5  # the take-off ends within 2.5 s
+        closest[label] = float(np.min(pairwise_min_distance(log.defender_position[swarm], in_phase1[swarm])))
+    assert closest["now"] >= 0.5 > closest["session 4"]
 
 
 def test_the_unnormalized_paper_gain_breaks_a_thirty_swarm_up() -> None:

@@ -1,18 +1,25 @@
 # Base of the swarm-N scenarios: "paper" sized for its n_defenders by the load-time scaling rule
 # (target_protection.sim.scenario.apply_scaling), so `--param n_defenders=50` rescales it. The rule
-# derives r_min (neighbours scaling.spacing_m apart at equal gaps: 0.81 m at n = 10, 2.39 m at 30,
-# 7.96 m at 100), k_phi = kappa (2π/n)², the arc-length angles, the zones, the attacker's start,
+# derives r_min (neighbours scaling.spacing_m + spacing_margin_m apart at equal gaps: 0.97 m at n = 10,
+# 2.87 m at 30, 9.55 m at 100), k_phi = kappa (2π/n)², the arc-length angles, the zones, the attacker's start,
 # the arrival radius and the spawn disc; the paper scenario itself is never scaled.
 base: paper
 scaling:
   enabled: true
   spacing_m: 0.5          # d_min of SPEC §5.1
+  # m: the equal spacing is 0.6 m, not d_min: the ring spreads about equal gaps (±15 % while Target 1 turns,
+  # n = 10), so at 0 every run had pairs at 0.39–0.47 m (tuning seeds 1000–1009, n = 10 and 30)
+  spacing_margin_m: 0.1
   kappa: 1.0              # 1/s; the closed-loop bound is 4.6 (encirclement.stable_kappa, lag 0.08 s)
 defender:
   # The large-swarm options of the core, off in "paper" (whose runs they leave bit-identical):
   encirclement:
-    approach_limit: 0.2   # m: close in on the circle at ~0.4 m/s so the phase law can spread first
-    separation: 0.7       # m: waypoint pushed off neighbours nearer than this (the phase law sees angles)
+    # m: close in on the circle at ~0.2 m/s so the phase law can spread first (0.2, ~0.4 m/s: Defenders spawned
+    # beyond the circle at a small angular gap descended onto it, chord shrinking with the radius, to 0.46 m)
+    approach_limit: 0.1
+    # m: waypoint pushed off neighbours nearer than this (the phase law sees angles); 0.7 left pairs of the
+    # first formation at 0.46–0.49 m with the 0.6 m spacing
+    separation: 0.8
     join_clearance: 0.45  # m: a newcomer waits this far above a Defender already on the circle beneath it
     closing_time: 0.5     # s: the phase law closes a gap at most at (gap − 0.3 m/r)/this beyond ω_d (crowds)
   phase_filter:

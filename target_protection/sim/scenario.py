@@ -287,6 +287,8 @@ def apply_scaling(scenario: Scenario) -> Scenario:
     # attacker at r_detec, or it would enter Phase 2 at once, on the side it comes from.
     clear = radius + radius + margin + 2.0 * flocking.spacing - mission.r_detec
     grow_detec = max(grow_safe, flight, clear)
+    if abs(grow_detec) < 1e-9:  # a scaled scenario's own rounding (≈ 1e-15 m): keeps the rule idempotent
+        grow_detec = 0.0
     intruder = scenario.intruder
     layout = replace(scenario.layout, min_separation_m=max(scenario.layout.min_separation_m, rule.spacing_m))
     scaled = replace(
