@@ -200,7 +200,8 @@ class DefenderBrain:
             # A target point far outside its filter's gate (an outlier) must not move the gaps either.
             update = intruder_update if encircled == "intruder" else self.last_ground_update
             refused = update is not None and update.nis > gap_params.centre_outlier_nis  # NaN: not computed
-            centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params, encircled == "intruder", refused)
+            centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params, intruder=encircled == "intruder",
+                                                 refused=refused)
             gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
                                 gap_params.radial_band, centre_std)
             if gaps is not None:
