@@ -14,9 +14,10 @@ scaling:
 defender:
   # The large-swarm options of the core, off in "paper" (whose runs they leave bit-identical):
   encirclement:
-    # m: close in on the circle at ~0.2 m/s so the phase law can spread first (0.2, ~0.4 m/s: Defenders spawned
-    # beyond the circle at a small angular gap descended onto it, chord shrinking with the radius, to 0.46 m)
-    approach_limit: 0.1
+    # m: close in on the circle at ~0.14 m/s so the phase law can spread first (0.2, ~0.4 m/s: Defenders spawned
+    # beyond the circle at a small angular gap descended onto it, chord shrinking with the radius, to 0.46 m;
+    # 0.1 → 0.07 on seeds 1000–1009: worst-run Phase-1 distance n = 10 / 30 0.557 / 0.507 → 0.579 / 0.520 m)
+    approach_limit: 0.07
     # m: waypoint pushed off neighbours nearer than this (the phase law sees angles); 0.7 left pairs of the
     # first formation at 0.46–0.49 m with the 0.6 m spacing
     separation: 0.8
