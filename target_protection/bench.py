@@ -29,9 +29,11 @@ from target_protection.core.phase_gaps import PhaseGapFilter, measure_gaps
 from target_protection.sim.runner import run
 from target_protection.sim.scenario import load_scenario
 
+TIMEIT_REPEATS = 5  # best of this many rounds
+
 
 def _per_call_us(statement: Any, number: int) -> float:
-    return min(timeit.repeat(statement, number=number, repeat=5)) / number * 1e6
+    return min(timeit.repeat(statement, number=number, repeat=TIMEIT_REPEATS)) / number * 1e6
 
 
 DRIVE_SPEED_M_S = 0.25  # the driving target of the update timing: a circle at this speed ...
@@ -43,7 +45,8 @@ def _update_us(params: DefenderParams, speed: float, yaw_rate: float, calls: int
     and ``yaw_rate`` rad/s (0, 0: standing, the held track), fixes with σ = 0.02 m drawn along the true path
     beforehand (every timed call takes the next one, so the track stays consistent)."""
     rng = np.random.default_rng(0)
-    total = calls * 5 + 64  # timeit.repeat's 5 rounds, and the warm-up before them
+    warm_up = 64  # updates past the filter's start-up (heading resolved, or the hold entered)
+    total = calls * TIMEIT_REPEATS + warm_up
     t = 0.1 * np.arange(total)
     heading = yaw_rate * t
     if yaw_rate:
@@ -60,7 +63,7 @@ def _update_us(params: DefenderParams, speed: float, yaw_rate: float, calls: int
         liekf.predict(t[k])
         liekf.update(t[k], fixes[k], N)
 
-    for _ in range(64):  # past the filter's start-up (heading resolved, or the hold entered)
+    for _ in range(warm_up):
         update()
     per_call = _per_call_us(update, calls)
     # What was timed is the path named: held or driving throughout, one track (χ² gating drops ~0.1 %).
