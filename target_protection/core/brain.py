@@ -342,7 +342,8 @@ class DefenderBrain:
                 if refused.any():
                     self.counters.add(reason, int(refused.sum()))
             points = points[good]
-        return points @ R.T
+        rotated: Vector = points @ R.T
+        return rotated
 
     def _estimates(self) -> tuple[TargetMean | None, TargetMean | None]:
         """Current (Target 1, Target 2) means (no covariance: control never reads it); None for a filter

@@ -99,7 +99,8 @@ class TargetEstimate:
         """Horizontal velocity in ``odom`` (m/s); zero when judged stopped."""
         if self.stopped:
             return np.zeros(2)
-        return self.speed * np.array([np.cos(self.heading), np.sin(self.heading)])
+        velocity: Vector = self.speed * np.array([np.cos(self.heading), np.sin(self.heading)])
+        return velocity
 
 
 @dataclass(frozen=True, slots=True)
