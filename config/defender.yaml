@@ -45,8 +45,8 @@
       zupt_entry_heading_std: 0.66
       zupt_unresolved_lateral: false
     phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.15, rate_time_constant: 0.5,
-      offset_drift_std: 0.03, measurement_std: 0.02, raw_centre_weight: 0.5, raw_centre_weight_intruder: 0.0,
-      centre_outlier_nis: 30.0, estimate_std: 0.019, min_radius: 0.05, gap_guard: 0.05,
+      offset_drift_std: 0.03, measurement_std: 0.02, raw_centre_weight: 0.6, raw_centre_weight_intruder: 0.0,
+      centre_outlier_nis: 30.0, estimate_std: 0.03, min_radius: 0.05, gap_guard: 0.05,
       radial_band: 0.0, missing_scans: 8, neighbour_law_limit: 0.5}
     encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, omega_min: 0.0,
       omega_max: 3.0, phase_servo_limit: 0.2, approach_limit: 0.0, separation: 0.0,

@@ -143,14 +143,19 @@ class PhaseFilterParams:
     # The centre the gaps are measured about: this weight on the scan's raw target vector, the rest on the
     # target filter's position at the scan's stamp (1.0: raw only, as SPEC §4 writes; phase_gaps.gap_centre),
     # around Target 1 and around Target 2: Target 2's filter error decorrelates twice as fast, and the gap
-    # filter averages it as it would the raw noise, so the raw vector only adds noise there
-    raw_centre_weight: float = 0.5
+    # filter averages it as it would the raw noise, so the raw vector only adds noise there. Session 6, with
+    # estimate_std (closed loop, seeds 1000–1039; Phase 1 / Phase 2 gap RMSE): (0.5, 0.019 m) 3.070° / 2.704°,
+    # (0.5, 0.025) 3.065 / 2.635, (0.6, 0.025) 3.062 / 2.693, (0.6, 0.03) 3.058 / 2.640, (0.7, 0.03) 3.066 /
+    # 2.751, (0.4, 0.03) 3.102 / 2.643, (0.5, 0.04) 3.097 / 2.687
+    raw_centre_weight: float = 0.6
     raw_centre_weight_intruder: float = 0.0
     # A scan's target point whose NIS in its target filter exceeds this (3 dof; 30 ≈ the χ² quantile at
     # 1 − 10⁻⁶) is an outlier and left out of the centre: the filter's 0.999 gate also refuses true points
     # of a lagging track (NIS 17–20 in the paper scenario), for which the raw vector is the better centre
     centre_outlier_nis: float = 30.0
-    estimate_std: float = 0.019  # m per axis: the target filter's position error as the gap measurement sees it
+    # m per axis: the target filter's position error as the gap measurement sees it (an effective σ, tuned with
+    # the weights above: its error is correlated over scans, which R cannot say)
+    estimate_std: float = 0.03
     min_radius: float = 0.05  # m: scans with a Defender closer than this to the target give no gap update
     gap_guard: float = 0.05  # rad: gaps are kept in [gap_guard, 2π − gap_guard]
     radial_band: float = 0.0  # m: if > 0, neighbours are the friendlies within this of the own radius (measure_gaps)

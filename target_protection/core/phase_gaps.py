@@ -42,12 +42,13 @@ Decisions (beyond the paper):
   α = 0.35 and ``rate_std`` 0.15 (seeds 1000–1019): Phase 1 3.31° → 3.13°, Phase 2 3.25° → 2.95°.
   Session 5, with the neighbours' phase law (closed loop, seeds 1000–1039): α = 0.2, 0.35, 0.5, 0.65, 0.8 gave
   Phase 1 3.153°, 3.091°, 3.070°, 3.074°, 3.087° but Phase 2 2.710°, 2.770°, 2.881°, 2.941°, 3.027°, so each
-  target has its own weight (``raw_centre_weight`` 0.5 about Target 1, ``raw_centre_weight_intruder`` 0.0
-  about Target 2; Phase 2 with 0.2, 0.1, 0.0: 2.759°, 2.727°, 2.704°; seeds 0–49: Phase 1 3.033° → 3.026°,
-  Phase 2 2.672° → 2.542°). Why they differ, as far as measured: Target 2's filter error decorrelates twice
-  as fast (horizontal autocorrelation 0.56 / 0.27 at 0.1 / 0.2 s, against Target 1's 0.73 / 0.53; 13.5 and
-  14.6 mm per axis, seeds 1000–1007), so the gap filter, which averages over a few scans only, averages it
-  down as it does the raw noise, which is larger (20 mm): there the raw vector only adds noise. Tried without gain: the
+  target has its own weight (``raw_centre_weight`` 0.5, 0.6 since session 6, about Target 1,
+  ``raw_centre_weight_intruder`` 0.0 about Target 2; Phase 2 with 0.2, 0.1, 0.0: 2.759°, 2.727°, 2.704°;
+  seeds 0–49: Phase 1 3.033° → 3.026°, Phase 2 2.672° → 2.542°). Why they differ, as far as measured:
+  Target 2's filter error decorrelates twice as fast (horizontal autocorrelation 0.56 / 0.27 at 0.1 / 0.2 s,
+  against Target 1's 0.73 / 0.53; 13.5 and 14.6 mm per axis, seeds 1000–1007), so the gap filter, which
+  averages over a few scans only, averages it down as it does the raw noise, which is larger (20 mm): there
+  the raw vector only adds noise. Tried without gain: the
   filter's *prior* at the stamp instead of its posterior (Phase 1 3.31° at α 0.35, 3.16° at 0.5: the
   prior lacks the scan), R from the filter's actual covariance, (1 − α²)P + α²σ², P the posterior's, whose
   cross-covariance with the scan's noise is P itself (3.093°), and shifting the gap state by the jump of the
@@ -56,7 +57,8 @@ Decisions (beyond the paper):
   outlying point would move the gaps by half its offset (``outliers`` scenario, Phase 1 11.5° at α 0.35,
   14.5° at 0.5, 6.9° with the rule; seeds 1000–1009). Not every refused point: the filter's 0.999 gate also refuses
   true points of a lagging track (NIS 17–20 in ``paper``, against 1600–8400 for the 1–2 m outliers), and
-  leaving those out too cost 0.02° in Phase 1.
+  leaving those out too cost 0.02° in Phase 1. Session 6: ``estimate_std`` 0.019 → 0.03 m with α 0.5 → 0.6 (a
+  grid over both, closed loop, seeds 1000–1039, in params.py): Phase 1 3.070° → 3.058°, Phase 2 2.704° → 2.640°.
 * **Prediction with carried rates** (SPEC §4 allows "carry gap rates in the state"):
   ḋ_ahead = ω_k − ω_i = ω_d + c + β_k − ω_i and ḋ_behind = ω_i − ω_j = ω_i − ω_d − c − β_j, with
   ω_i the Defender's *measured* own rate about the target (odometry velocity against the target
