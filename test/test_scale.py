@@ -512,3 +512,20 @@ def test_alpha_terms_over_the_nearby_subset_equal_those_over_all(k: int) -> None
         rel_velocity = np.where(known[:, None], estimated - own_velocity[:2], 0.0)
         np.testing.assert_allclose(u[:2], agent.lattice.alpha_terms(rel, rel_velocity), atol=1e-12)
         assert np.linalg.norm(u[:2]) > 0.1 and known[:3].all()
+
+
+def test_the_closing_floor_keeps_the_first_formation_clear_of_d_min() -> None:
+    """swarm.yaml's closing floor (0.55 m of arc, session 6): the phase law stops closing a gap that much short of
+    a neighbour, so the first formation of swarm-30 seed 1004 keeps its pairs >= 0.55 m apart (3D, true positions,
+    whole swarm in PHASE1); with the former 0.3 m a Defender squeezed from behind closed to 0.52 m at t = 10 s."""
+    seconds = 14.0
+    closest = {}
+    for floor in (0.55, 0.3):
+        scenario = load_scenario("swarm-30", {"intruder.enabled": False, "duration_s": seconds,
+                                              "defender.encirclement.closing_floor": floor})
+        log = run(scenario, 1004).log
+        in_phase1 = log.phase == PHASE_CODE[Phase.PHASE1]
+        swarm = np.all(in_phase1, axis=1)
+        closest[floor] = float(np.min(pairwise_min_distance(log.defender_position[swarm], in_phase1[swarm])))
+    assert load_scenario("swarm-30").defender.encirclement.closing_floor == 0.55
+    assert closest[0.55] >= 0.55 > closest[0.3]

@@ -22,7 +22,11 @@ defender:
     # first formation at 0.46–0.49 m with the 0.6 m spacing
     separation: 0.8
     join_clearance: 0.45  # m: a newcomer waits this far above a Defender already on the circle beneath it
-    closing_time: 0.5     # s: the phase law closes a gap at most at (gap − 0.3 m/r)/this beyond ω_d (crowds)
+    closing_time: 0.5     # s: the phase law closes a gap at most at (gap − closing_floor/r)/this beyond ω_d (crowds)
+    # m of arc the closing limit keeps: the 0.6 m spacing less a margin (0.3 let the first formation squeeze pairs to
+    # 0.50–0.52 m; 0.3 → 0.55 on seeds 1000–1009, worst-run Phase-1 distance n = 10 / 30 0.579 / 0.520 → 0.605 /
+    # 0.569 m, formation error 1.90 / 2.29° → 2.17 / 2.44°; n = 100 seeds 1000–1001 0.511 / 0.529 → 0.560 / 0.565 m)
+    closing_floor: 0.55
   phase_filter:
     radial_band: 0.95     # m: neighbours on the circle only (not those still flying round outside it)
   flocking:
