@@ -27,7 +27,14 @@ from target_protection.core.phase_gaps import measure_gaps
 from target_protection.core.types import Phase
 from target_protection.core.validation import ParameterError
 from target_protection.sim.runner import run
-from target_protection.sim.scenario import ScalingParams, apply_scaling, load_scenario, ring_radius, spawn_radius
+from target_protection.sim.scenario import (
+    ScalingParams,
+    Scenario,
+    apply_scaling,
+    load_scenario,
+    ring_radius,
+    spawn_radius,
+)
 from target_protection.sim.world import World
 
 TWO_PI = 2.0 * math.pi
@@ -463,12 +470,17 @@ def test_phase1_neighbours_stay_d_min_apart_through_the_first_formation(n: int, 
     overrides: dict[str, object] = {"intruder.enabled": False, "duration_s": seconds}
     closest = {}
     for label, extra in (("now", {}), ("session 4", SESSION4_SPACING)):
-        log = run(load_scenario(f"swarm-{n}", {**overrides, **extra}), seed).log
-        in_phase1 = log.phase == PHASE_CODE[Phase.PHASE1]
-        swarm = np.all(in_phase1, axis=1)
-        assert swarm.sum() * log.dt > seconds - 2.5  # the take-off ends within 2.5 s
-        closest[label] = float(np.min(pairwise_min_distance(log.defender_position[swarm], in_phase1[swarm])))
+        closest[label], together = phase1_closest_pair(load_scenario(f"swarm-{n}", {**overrides, **extra}), seed)
+        assert together > seconds - 2.5  # the take-off ends within 2.5 s
     assert closest["now"] >= 0.5 > closest["session 4"]
+
+
+def phase1_closest_pair(scenario: Scenario, seed: int) -> tuple[float, float]:
+    """(closest true 3D pair distance, m, while the whole swarm is in PHASE1; that time, s) of one run."""
+    log = run(scenario, seed).log
+    in_phase1 = log.phase == PHASE_CODE[Phase.PHASE1]
+    swarm = np.all(in_phase1, axis=1)
+    return float(np.min(pairwise_min_distance(log.defender_position[swarm], in_phase1[swarm]))), swarm.sum() * log.dt
 
 
 def test_the_unnormalized_paper_gain_breaks_a_thirty_swarm_up() -> None:
@@ -523,9 +535,6 @@ def test_the_closing_floor_keeps_the_first_formation_clear_of_d_min() -> None:
     for floor in (0.55, 0.3):
         scenario = load_scenario("swarm-30", {"intruder.enabled": False, "duration_s": seconds,
                                               "defender.encirclement.closing_floor": floor})
-        log = run(scenario, 1004).log
-        in_phase1 = log.phase == PHASE_CODE[Phase.PHASE1]
-        swarm = np.all(in_phase1, axis=1)
-        closest[floor] = float(np.min(pairwise_min_distance(log.defender_position[swarm], in_phase1[swarm])))
+        closest[floor] = phase1_closest_pair(scenario, 1004)[0]
     assert load_scenario("swarm-30").defender.encirclement.closing_floor == 0.55
     assert closest[0.55] >= 0.55 > closest[0.3]
