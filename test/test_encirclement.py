@@ -8,9 +8,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from target_protection.core.encirclement import encircle, phase_law, stable_k_phi_bound
+from target_protection.core.brain import DefenderBrain
+from target_protection.core.encirclement import encircle, low_passed, phase_law, stable_k_phi_bound
 from target_protection.core.params import EncirclementParams
 from target_protection.core.phase_gaps import measure_gaps
+from target_protection.core.types import Command, Phase
+from target_protection.sim.runner import run
+from target_protection.sim.scenario import load_scenario
+from target_protection.sim.world import World
 
 TWO_PI = 2.0 * math.pi
 DT = 0.01
@@ -96,6 +101,48 @@ def test_nominal_rate_outruns_the_target() -> None:
     floored = encircle(np.array([0.0, 0.5, 0.5]), np.zeros(3), np.zeros(2), None,
                        replace(PAPER, omega_min=0.2), DT, height=0.5)
     assert floored.nominal_omega == 0.2
+
+
+def test_nominal_rate_from_a_given_speed_keeps_the_feed_forward() -> None:
+    v_t = np.array([0.3, -0.1])
+    own = np.array([0.0, 0.5, 0.5])
+    slow = encircle(own, np.zeros(3), v_t, None, PAPER, DT, height=0.5, nominal_speed=0.1)
+    assert slow.nominal_omega == pytest.approx(1.1 * 0.1 / 0.5)
+    # The feed-forward still carries the target's velocity: only the rate about it changes.
+    ux, uy = math.cos(slow.reference_phase), math.sin(slow.reference_phase)
+    tangential = slow.omega * slow.radius
+    assert slow.velocity == pytest.approx([0.3 - tangential * uy, -0.1 + tangential * ux, 0.0], abs=1e-12)
+
+
+def test_low_pass_step_response_is_exact() -> None:
+    value = 0.0
+    for _ in range(100):  # 1 s of 0.01 s steps toward 1 with τ = 0.5 s
+        value = low_passed(value, 1.0, 0.01, 0.5)
+    assert value == pytest.approx(1.0 - math.exp(-2.0), rel=1e-12)
+    assert low_passed(0.3, 0.7, 0.01, 0.0) == 0.7
+
+
+def _nominal_rate_spread(time_constant: float) -> float:
+    """RMS difference (rad/s) of the Defenders' ω_d over a paper run's Phase 1 (seed 1000, after 8 s)."""
+    scenario = load_scenario("paper", {"defender.encirclement.nominal_speed_time_constant": time_constant,
+                                       "intruder.attack_start_s": 25.0})
+    rates: list[list[float]] = []
+
+    def on_tick(world: World, brains: dict[str, DefenderBrain], commands: dict[str, Command]) -> None:
+        if world.t > 8.0 and all(brain.phase is Phase.PHASE1 for brain in brains.values()):
+            rates.append([brain.nominal_rate for brain in brains.values()])
+
+    run(scenario, 1000, on_tick=on_tick)
+    table = np.array(rates)
+    differences = [table[:, i] - table[:, j] for i, j in ((0, 1), (0, 2), (1, 2))]
+    return float(np.sqrt(np.mean(np.square(differences))))
+
+
+def test_a_low_passed_nominal_speed_brings_the_defenders_nominal_rates_together() -> None:
+    # Each Defender's speed estimate has its own noise: raw, two nominal rates differ by ~0.08 rad/s RMS.
+    raw, smoothed = _nominal_rate_spread(0.0), _nominal_rate_spread(1.0)
+    assert raw > 0.05
+    assert smoothed < 0.5 * raw
 
 
 def test_radius_stretches_ahead_of_a_moving_target_only() -> None:

@@ -34,7 +34,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from target_protection.core.encirclement import collapse_rate, encircle, time_to_breach
+from target_protection.core.encirclement import collapse_rate, encircle, low_passed, time_to_breach
 from target_protection.core.flocking import Flocking
 from target_protection.core.liekf import TargetLIEKF, TargetMean, UpdateResult
 from target_protection.core.mission import MissionInputs, PhaseManager
@@ -102,6 +102,7 @@ class DefenderBrain:
         self._nominal_rate = 0.0
         self._radius = math.nan
         self._reference_phase: float | None = None  # integrated waypoint phase of the encirclement, rad
+        self._nominal_speed: float | None = None  # m/s: the encircled target's low-passed speed, for ω_d
         self._start_height: float | None = None  # m: own z at the first odometry sample (on the ground)
         self._collapse_radius: float | None = None
         self._collapse_rate = 0.0  # m/s: the neutralization collapse's current rate
@@ -257,6 +258,11 @@ class DefenderBrain:
         return self.mission.phase
 
     @property
+    def nominal_rate(self) -> float:
+        """ω_d (rad/s) of the last encirclement command, 0 before one about the current centre."""
+        return self._nominal_rate
+
+    @property
     def intruder_last_seen(self) -> float | None:
         """Capture stamp (s) of the latest Target 2 report its track accepted; None before the first."""
         return self._last_intruder_seen
@@ -378,7 +384,7 @@ class DefenderBrain:
             return
         if _ENCIRCLED.get(transition.to_phase) != _ENCIRCLED.get(before):
             self.gap_filter.reset()  # gaps are measured around another centre now
-            self._reference_phase = None
+            self._reference_phase = self._nominal_speed = None
             self._own_rate = self._nominal_rate = 0.0
         if transition.to_phase in (Phase.TRANSITION, Phase.PHASE1):
             self.flocking.reset()
@@ -485,6 +491,15 @@ class DefenderBrain:
             offset = leader + reach if d_ahead <= d_behind else follower - reach
         return min(max(offset, -usable), usable)
 
+    def _low_passed_speed(self, speed: float) -> float:
+        """The encircled target's speed (m/s) low-passed for ω_d (encirclement.nominal_speed_time_constant),
+        one control period per call; restarted at ``speed`` when the encircled centre changes."""
+        time_constant = self.params.encirclement.nominal_speed_time_constant
+        if self._nominal_speed is not None:
+            speed = low_passed(self._nominal_speed, speed, self.params.dt, time_constant)
+        self._nominal_speed = speed
+        return speed
+
     def _position_command(self, t: float, own: Odometry, ground: TargetMean | None, intruder: TargetMean | None,
                           yaw: float | None) -> Command | None:
         """The current phase's waypoint and feed-forward (module doc), carrying ``yaw``; None without a
@@ -535,10 +550,11 @@ class DefenderBrain:
                                         self._collapse_radius - self._collapse_rate * self.params.dt)
             radius = self._collapse_radius
         gaps = self.gap_filter.gaps if self.gap_filter.initialized and self.gap_filter.n_neighbours > 0 else None
+        velocity_xy = centre.velocity_xy
         result = encircle(
             own.position,
             centre.position,
-            centre.velocity_xy,
+            velocity_xy,
             gaps,
             enc,
             self.params.dt,
@@ -549,6 +565,7 @@ class DefenderBrain:
             reference_phase=self._reference_phase,
             push=self.flocking.separation(enc.separation),  # scale (swarm-N): safety margin to neighbours
             radius_floor=self.flocking.join_floor(own.position[:2], centre.position[:2], enc.join_clearance),
+            nominal_speed=self._low_passed_speed(math.hypot(*velocity_xy.tolist())),
         )
         self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
         self._reference_phase = result.reference_phase

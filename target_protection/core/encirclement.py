@@ -153,11 +153,20 @@ def closing_limit(omega: float, omega_d: float, gaps: tuple[float, float], floor
     return min(max(omega, low), high)
 
 
+def low_passed(previous: float, value: float, dt: float, time_constant: float) -> float:
+    """One exact step of the first-order low-pass ẏ = (value − y)/time_constant over ``dt`` (both s) from
+    ``previous``, ``value`` held over the step; time_constant 0 passes ``value`` through."""
+    if time_constant <= 0.0:
+        return value
+    return previous + (1.0 - math.exp(-dt / time_constant)) * (value - previous)
+
+
 def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: Vector,
              gaps: tuple[float, float] | None, params: EncirclementParams, dt: float, height: float,
              radius: float | None = None, n_defenders: int | None = None,
              gap_guard: float = 0.05, reference_phase: float | None = None,
-             push: tuple[float, float] = (0.0, 0.0), radius_floor: float = 0.0) -> EncircleCommand:
+             push: tuple[float, float] = (0.0, 0.0), radius_floor: float = 0.0,
+             nominal_speed: float | None = None) -> EncircleCommand:
     """Next encirclement waypoint and feed-forward velocity (SPEC §5.1).
 
     own_position: (3,) m, own position in ``odom``. target_position: (3,) m, filtered target
@@ -171,7 +180,8 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
     override (the collapse brings the Defenders together on purpose). radius_floor: m, the placement radius
     is at least this (:meth:`~target_protection.core.flocking.Flocking.join_floor`: a newcomer waits above
     a Defender on the circle), raised by at most ``approach_limit`` per tick beyond the measured radius when
-    that is set; ignored with a ``radius`` override.
+    that is set; ignored with a ``radius`` override. nominal_speed: m/s, the target speed ω_d is computed
+    from (the brain's low-passed ‖v_t‖, EncirclementParams.nominal_speed_time_constant); None: ‖v_t‖.
 
     * φ_i = atan2 of own minus target (horizontal).
     * Base phase φ_b = φ_i + clip(wrap(reference_phase − φ_i), ±phase_servo_limit), or φ_i without
@@ -179,8 +189,9 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
       error (the vehicle lagging the target's acceleration, say) is servoed out instead of being
       accepted as a phase shift; the clip (anti-windup) keeps the placement within
       ``phase_servo_limit`` of the measured phase, the closed-loop placement of SPEC §5.1.
-    * ω_d = max(k_ω ‖v_t‖ / r, ω_min) with r the un-stretched radius (``radius`` or r_min): the
-      stretch needs ω_i, which needs ω_d, and is at most k_r ‖v_t‖ Δt (0.054 m with the paper's gains).
+    * ω_d = max(k_ω s / r, ω_min) with s = nominal_speed or ‖v_t‖ and r the un-stretched radius (``radius``
+      or r_min): the stretch needs ω_i, which needs ω_d, and is at most k_r ‖v_t‖ Δt (0.054 m with the
+      paper's gains).
     * ω_i from :func:`phase_law`, with ``closing_time`` > 0 (and gaps, no ``radius`` override) bounded by
       :func:`closing_limit` with the floor ``closing_floor``/r_min rad.
     * r_i = r_min + max(0, k_r d_r cos α), d_r = ‖v_t‖ Δt, α between the next radial unit vector
@@ -204,7 +215,8 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
     vx, vy = target_velocity_xy.tolist()
     phase = math.atan2(oy - ty, ox - tx)
     base_radius = params.r_min if radius is None else radius
-    omega_d = max(params.k_omega * math.hypot(vx, vy) / base_radius, params.omega_min)
+    speed = math.hypot(vx, vy) if nominal_speed is None else nominal_speed
+    omega_d = max(params.k_omega * speed / base_radius, params.omega_min)
     k_phi = params.k_phi
     if params.kappa > 0.0 and n_defenders is not None:
         if n_defenders < 1:

@@ -193,6 +193,14 @@ class EncirclementParams:
     kappa: float = 0.0  # if > 0: k_phi = kappa·(2π/n)² with n = seen Defenders + 1 (large swarms)
     k_r: float = 15.0
     k_omega: float = 1.1
+    # s: ω_d = k_ω ‖v_t‖/r uses the target filter's speed low-passed with this time constant (first order;
+    # 0 = the filter's own speed, as the paper). Each Defender's speed estimate has its own noise, so the
+    # nominal rates of two Defenders differed by ≈ 0.1 rad/s RMS, correlated over ~0.5 s: a gap-rate
+    # disturbance no Defender sees (phase_gaps.py). Low-passed, a change of speed reaches ω_d later, but for
+    # all Defenders alike. Closed loop, paper, seeds 1000–1049 / 1050–1099, Phase 1 gap RMSE: 0 → 3.052° /
+    # 3.021°, 0.5 s → 3.019°, 1 s → 3.012° / 2.985°, 1.5 s → 3.014° / 2.986°, 3 s → 3.026°, 6 s → 3.031°
+    # (Phase 2 with 1 s: 2.596° → 2.523° / 2.533° → 2.496°; target RMSE, containment, ahead unchanged).
+    nominal_speed_time_constant: float = 1.0
     omega_min: float = 0.0
     omega_max: float = 3.0
     phase_servo_limit: float = 0.2  # rad: waypoint phase at most this far from the measured phase
@@ -219,6 +227,7 @@ class EncirclementParams:
         require_non_negative("k_r", self.k_r)
         if not self.k_omega > 1.0:
             raise ParameterError("k_omega", f"must be > 1 (Defenders must outrun the target), got {self.k_omega!r}")
+        require_non_negative("nominal_speed_time_constant", self.nominal_speed_time_constant)
         require_non_negative("omega_min", self.omega_min)
         require_positive("omega_max", self.omega_max)
         require_range("phase_servo_limit", self.phase_servo_limit, 0.0, math.pi)
