@@ -112,7 +112,10 @@ Decisions (beyond the paper):
   commanded rate, a low-passed target velocity (τ 0.05–0.4 s), a low-passed ω_d (0.3–3 s), a damped
   second-order rate model fitted to that oscillation, or the circumcentre of the three Defenders as a
   gap centre were all no better (the last much worse: their radii differ), and Q, R, τ, α, the gate are
-  flat within ±0.03°. A run's gap RMSE follows its target-filter RMSE (2.8° at 20 mm, 3.3° at 22–23 mm):
+  flat within ±0.03°. (Those were models of the prediction, replayed. In the controller, a low-passed speed
+  for ω_d does help, session 7: it makes the neighbours' nominal rates agree, 0.084 → 0.030 rad/s RMS
+  apart, so there is less of that rate error to predict; EncirclementParams.nominal_speed_time_constant.)
+  A run's gap RMSE follows its target-filter RMSE (2.8° at 20 mm, 3.3° at 22–23 mm):
   the target estimate is the lever. Session 5 (per-sample errors of closed-loop runs, seeds 1000–1039,
   Phase 1): the error is spread evenly, not in transients: 2.8–3.2° RMS in every bin of the time since the
   start (1–5 s after take-off included) and of the time since the last (re-)initialization, with the true
