@@ -456,17 +456,19 @@ def test_a_swarm_spreads_stably_without_collisions(n: int, seconds: float) -> No
     assert np.isfinite(error[-1])
 
 
-# Session 4's swarm.yaml: no spacing margin, the faster approach and the shorter push.
+# Session 4's swarm.yaml: no spacing margin, the faster approach and the shorter push; and its ω_d, on the raw
+# target speed (session 7 low-passes it, which alone lifts seed 1000's n = 30 pair from 0.495 to 0.509 m).
 SESSION4_SPACING: dict[str, object] = {"scaling.spacing_margin_m": 0.0, "defender.encirclement.approach_limit": 0.2,
-                                       "defender.encirclement.separation": 0.7}
+                                       "defender.encirclement.separation": 0.7,
+                                       "defender.encirclement.nominal_speed_time_constant": 0.0}
 
 
 @pytest.mark.parametrize(("n", "seed", "seconds"), [(10, 1005, 8.0), (30, 1000, 8.0)])
 def test_phase1_neighbours_stay_d_min_apart_through_the_first_formation(n: int, seed: int, seconds: float) -> None:
     """SPEC §5.1's d_min = 0.5 m between true positions (3D) whenever the whole swarm is in PHASE1: from the
     take-off spreading through the first formation onto the ring. Session 4's settings put these runs' pairs
-    0.44 / 0.45 m apart (Defenders spawned beyond the circle at a small angular gap descend onto it before the
-    phase law has spread them, and the equal spacing is d_min itself)."""
+    0.44 / 0.45 m apart then, 0.473 / 0.495 m on today's core (Defenders spawned beyond the circle at a small
+    angular gap descend onto it before the phase law has spread them, and the equal spacing is d_min itself)."""
     overrides: dict[str, object] = {"intruder.enabled": False, "duration_s": seconds}
     closest = {}
     for label, extra in (("now", {}), ("session 4", SESSION4_SPACING)):
