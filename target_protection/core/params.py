@@ -195,11 +195,12 @@ class EncirclementParams:
     k_omega: float = 1.1
     # s: ω_d = k_ω ‖v_t‖/r uses the target filter's speed low-passed with this time constant (first order;
     # 0 = the filter's own speed, as the paper). Each Defender's speed estimate has its own noise, so the
-    # nominal rates of two Defenders differed by ≈ 0.1 rad/s RMS, correlated over ~0.5 s: a gap-rate
-    # disturbance no Defender sees (phase_gaps.py). Low-passed, a change of speed reaches ω_d later, but for
-    # all Defenders alike. Closed loop, paper, seeds 1000–1049 / 1050–1099, Phase 1 gap RMSE: 0 → 3.052° /
-    # 3.021°, 0.5 s → 3.019°, 1 s → 3.012° / 2.985°, 1.5 s → 3.014° / 2.986°, 3 s → 3.026°, 6 s → 3.031°
-    # (Phase 2 with 1 s: 2.596° → 2.523° / 2.533° → 2.496°; target RMSE, containment, ahead unchanged).
+    # nominal rates of two Defenders differed by 0.084 rad/s RMS (paper seed 1000, Phase 1; 0.030 low-passed):
+    # a gap-rate disturbance no Defender sees (phase_gaps.py). Low-passed, a change of speed reaches ω_d
+    # later, but for all Defenders alike. Closed loop, paper, seeds 1000–1049 / 1050–1099, Phase 1 gap RMSE:
+    # 0 → 3.052° / 3.021°, 0.5 s → 3.019°, 1 s → 3.012° / 2.985°, 1.5 s → 3.014° / 2.986°, 3 s → 3.026°,
+    # 6 s → 3.031° (Phase 2 with 1 s: 2.596° → 2.523° / 2.533° → 2.496°; target RMSE, containment, ahead
+    # unchanged).
     nominal_speed_time_constant: float = 1.0
     omega_min: float = 0.0
     omega_max: float = 3.0
