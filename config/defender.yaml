@@ -51,7 +51,8 @@
     encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, nominal_speed_time_constant: 1.0,
       omega_min: 0.0, omega_max: 3.0, phase_servo_limit: 0.2, approach_limit: 0.0,
       separation: 0.0, join_clearance: 0.0, closing_time: 0.0, closing_floor: 0.3,
-      height_over_ground: 0.5, height_over_intruder: 0.0}
+      height_over_ground: 0.5, height_over_intruder: 0.0, acceleration_lead: 0.15,
+      acceleration_time_constant: 0.07}
     flocking: {spacing: 0.95, interaction_ratio: 1.2, sigma_epsilon: 0.1, bump_h: 0.2,
       action_a: 5.0, action_b: 5.0, c1_alpha: 5.0, c2_alpha: 1.5, c1_gamma: 2.5, c2_gamma: 1.5,
       max_speed: 1.0, arrival_factor: 1.5, association_gate: 0.2, velocity_gain: 0.4,

@@ -34,7 +34,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from target_protection.core.encirclement import collapse_rate, encircle, low_passed, time_to_breach
+from target_protection.core.encirclement import acceleration_lead, collapse_rate, encircle, low_passed, time_to_breach
 from target_protection.core.flocking import Flocking
 from target_protection.core.liekf import TargetLIEKF, TargetMean, UpdateResult
 from target_protection.core.mission import MissionInputs, PhaseManager
@@ -103,6 +103,7 @@ class DefenderBrain:
         self._radius = math.nan
         self._reference_phase: float | None = None  # integrated waypoint phase of the encirclement, rad
         self._nominal_speed: float | None = None  # m/s: the encircled target's low-passed speed, for ω_d
+        self._smoothed_velocity: tuple[float, float] | None = None  # m/s: its low-passed velocity, for the lead
         self._start_height: float | None = None  # m: own z at the first odometry sample (on the ground)
         self._collapse_radius: float | None = None
         self._collapse_rate = 0.0  # m/s: the neutralization collapse's current rate
@@ -384,7 +385,7 @@ class DefenderBrain:
             return
         if _ENCIRCLED.get(transition.to_phase) != _ENCIRCLED.get(before):
             self.gap_filter.reset()  # gaps are measured around another centre now
-            self._reference_phase = self._nominal_speed = None
+            self._reference_phase = self._nominal_speed = self._smoothed_velocity = None
             self._own_rate = self._nominal_rate = 0.0
         if transition.to_phase in (Phase.TRANSITION, Phase.PHASE1):
             self.flocking.reset()
@@ -569,7 +570,13 @@ class DefenderBrain:
         )
         self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
         self._reference_phase = result.reference_phase
-        velocity = result.velocity
+        position, velocity = result.position, result.velocity
+        if enc.acceleration_lead > 0.0:
+            target_velocity = (float(velocity_xy[0]), float(velocity_xy[1]))
+            (lead_x, lead_y), self._smoothed_velocity = acceleration_lead(
+                target_velocity, self._smoothed_velocity or target_velocity, self.params.dt,
+                enc.acceleration_time_constant, enc.acceleration_lead)
+            position = position + np.array((lead_x, lead_y, 0.0))
         if radius is not None and radius > self.params.neutralization.r_stop:
             # Feed the collapse rate forward along the measured radial: a position loop tracking the
             # shrinking waypoint alone lags a ramp by 2ζ/ω_n · rate ≈ 0.11 m, which delays the capture.
@@ -578,4 +585,4 @@ class DefenderBrain:
             if distance > 1e-6:
                 inward = self._collapse_rate / distance
                 velocity = velocity - np.array([inward * dx, inward * dy, 0.0])
-        return Command(t, result.position, velocity, yaw)
+        return Command(t, position, velocity, yaw)

@@ -20,6 +20,17 @@ gap-estimate RMSE rises 3.30° → 3.41° (the servo makes the neighbours' rates
 removes the extra ω Δt/τ of rate that the one-tick lead of the measured-phase placement adds
 through the position loop.
 
+Acceleration lead (decision, beyond SPEC §5.1; session 8). The vehicle's position loop, fed the waypoint and
+the velocity feed-forward, lags a reference that accelerates at a by about a/ω_n² (0.06 s² here): 7 cm while
+Target 1 starts at 1.2 m/s², the same for every Defender, since they all follow the one target. A common
+shift moves each Defender's phase about the target differently (by its tangential component over r), so the
+gaps open and close with every start, stop and turn, and the phase law, which takes that for spacing error,
+overshoots once the loops catch up: the 3-Defender ring's formation error is ~5° RMS in steady state, ~30 %
+less with 2.5× stiffer vehicles. The brain therefore moves the waypoint by ``acceleration_lead`` times the
+target's acceleration, estimated from its filtered velocity (:func:`acceleration_lead`; numbers in
+EncirclementParams). Only v_t's derivative: the derivative of the whole feed-forward would turn every phase-law
+correction into a position kick (Phase-2 gap RMSE 2.52° → 2.72°).
+
 Phase law (decision, SPEC §5.1):
 
     ω_i = ω_d + k_φ (1/d_behind − 1/d_ahead),   d_ahead, d_behind ∈ (0, 2π) unwrapped.
@@ -159,6 +170,23 @@ def low_passed(previous: float, value: float, dt: float, time_constant: float) -
     if time_constant <= 0.0:
         return value
     return previous + (1.0 - math.exp(-dt / time_constant)) * (value - previous)
+
+
+def acceleration_lead(velocity: tuple[float, float], smoothed: tuple[float, float], dt: float, time_constant: float,
+                      lead: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Waypoint lead (m) for the encircled target's acceleration, and the new low-passed velocity.
+
+    velocity: v_t this tick, m/s; smoothed: v̄, its low-pass up to the last tick (:func:`low_passed`,
+    ``time_constant`` τ s); dt: control period, s; lead: s². After v̄ ← low_passed(v̄, v_t), the acceleration
+    estimate is â = (v_t − v̄)(e^{Δt/τ} − 1)/Δt, the first-order filtered derivative of v_t, scaled so that it
+    is exact for a steady ramp (v_t = a t gives â = a), and the lead is ``lead`` · â: the offset by which a
+    position loop with velocity feed-forward lags a reference accelerating at â (1/ω_n² for an ideal PD,
+    more with the delays of â and the vehicle). Returns ((lead x, lead y), new v̄), both horizontal.
+    """
+    vx, vy = velocity
+    sx, sy = low_passed(smoothed[0], vx, dt, time_constant), low_passed(smoothed[1], vy, dt, time_constant)
+    gain = lead * math.expm1(dt / time_constant) / dt
+    return (gain * (vx - sx), gain * (vy - sy)), (sx, sy)
 
 
 def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: Vector,

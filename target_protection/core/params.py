@@ -220,6 +220,19 @@ class EncirclementParams:
     closing_floor: float = 0.3  # m of arc kept by the closing limit
     height_over_ground: float = 0.5  # h above ẑ_g of Target 1
     height_over_intruder: float = 0.0  # h above Target 2's estimated altitude
+    # s²: the waypoint leads by this times the encircled target's acceleration, estimated from its filtered
+    # velocity with a low-pass of ``acceleration_time_constant`` s (encirclement.acceleration_lead; 0 = off,
+    # the paper's waypoint). A position loop lags an accelerating target by ~a/ω_n², alike for every Defender
+    # (one target), which shifts them all the same way and so moves each one's phase differently: the
+    # formation's gaps open and close with every start, stop and turn, and the phase law, which sees that as
+    # spacing error, overshoots once the loop catches up. Closed loop, paper, seeds 1000–1049 (lead s², τ s):
+    # Phase-1 formation error 6.20° → 5.40° (0.15, 0.07), 5.51° (0.10, 0.07), 5.53° (0.22, 0.07); Phase-1 gap
+    # RMSE 3.01° → 2.95°, Phase 2 2.52° → 2.55°, target RMSE, containment, collisions unchanged; ``loss``
+    # seeds 1040–1119: re-spacing mean 3.87 → 3.22 s, 90th percentile 6.73 → 4.54 s, max 13.9 → 11.3 s.
+    # Leading by the derivative of the whole feed-forward (v_t plus the phase law's ω ρ) instead: Phase 2 gap
+    # RMSE 2.72°, the neighbours' rate corrections become position kicks.
+    acceleration_lead: float = 0.15
+    acceleration_time_constant: float = 0.07
 
     def validate(self) -> None:
         require_positive("r_min", self.r_min)
@@ -241,6 +254,8 @@ class EncirclementParams:
             raise ParameterError("omega_min", "must be <= omega_max")
         require_non_negative("height_over_ground", self.height_over_ground)
         require_range("height_over_intruder", self.height_over_intruder, -5.0, 5.0)
+        require_non_negative("acceleration_lead", self.acceleration_lead)
+        require_positive("acceleration_time_constant", self.acceleration_time_constant)
 
 
 @dataclass(frozen=True)
