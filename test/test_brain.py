@@ -117,6 +117,48 @@ def test_a_runtime_change_acts_as_if_the_brain_had_started_with_it() -> None:
     assert with_two_neighbours > 500
 
 
+def test_the_acceleration_lead_switched_off_and_on_at_run_time_starts_afresh() -> None:
+    """A shadow of one Defender with the lead differs from it (lead off, driving the world) by exactly the lead:
+    on for 6 s, off for 3 s (the offset is 0), then on again without a jump (no derivative against the
+    velocity of 3 s before)."""
+    scenario = load_scenario("paper")
+    off = replace(scenario.defender, encirclement=replace(scenario.defender.encirclement, acceleration_lead=0.0))
+    on = replace(off, encirclement=replace(off.encirclement, acceleration_lead=0.15))
+    world = World(scenario, seed=2)
+    brains = {name: DefenderBrain(off) for name in world.defender_names}
+    name = world.defender_names[0]
+    shadow = DefenderBrain(on)
+    offsets: list[tuple[float, float]] = []  # (t, horizontal distance of the shadow's waypoint from the brain's)
+    for _ in range(1300):
+        if world.t == pytest.approx(8.0):
+            shadow.reconfigure(off)
+        if world.t == pytest.approx(11.0):
+            shadow.reconfigure(on)
+        commands = {}
+        for other, brain in brains.items():
+            brain.on_odometry(world.odometry(other))
+            for scan in world.scans(other):
+                brain.on_scan(scan)
+            command = brain.step(world.t)
+            if command is not None:
+                commands[other] = command
+        shadow.on_odometry(world.odometry(name))
+        for scan in world.scans(name):
+            shadow.on_scan(scan)
+        mirrored = shadow.step(world.t)
+        if mirrored is not None and shadow.phase is Phase.PHASE1:
+            offsets.append((world.t, float(np.hypot(*(mirrored.position - commands[name].position)[:2]))))
+        world.step(commands)
+    table = np.array(offsets)
+    t, offset = table[:, 0], table[:, 1]
+    assert offset[(t > 3.0) & (t < 7.9)].max() > 0.005  # the lead acts
+    assert offset[(t > 8.05) & (t < 10.95)].max() == 0.0  # off: the paper's waypoint
+    after = offset[(t > 10.995) & (t < 11.5)]
+    # On again: from zero, and no jump beyond the lead's own step at a scan (≤ 0.05 m here; a stale low-pass,
+    # 3 s old, jumped 1.2 m).
+    assert after[0] == 0.0 and np.abs(np.diff(after)).max() < 0.1
+
+
 def test_bad_inputs_are_counted_not_used() -> None:
     brain = DefenderBrain(DefenderParams())
     eye = np.eye(3)

@@ -577,6 +577,8 @@ class DefenderBrain:
                 target_velocity, self._smoothed_velocity or target_velocity, self.params.dt,
                 enc.acceleration_time_constant, enc.acceleration_lead)
             position = position + np.array((lead_x, lead_y, 0.0))
+        else:  # switched off at run time: a later switch-on must not differentiate against a stale velocity
+            self._smoothed_velocity = None
         if radius is not None and radius > self.params.neutralization.r_stop:
             # Feed the collapse rate forward along the measured radial: a position loop tracking the
             # shrinking waypoint alone lags a ramp by 2ζ/ω_n · rate ≈ 0.11 m, which delays the capture.
