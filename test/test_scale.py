@@ -456,13 +456,11 @@ def test_a_swarm_spreads_stably_without_collisions(n: int, seconds: float) -> No
     assert np.isfinite(error[-1])
 
 
-# Session 4's swarm.yaml: no spacing margin, the faster approach and the shorter push; its ω_d, on the raw
-# target speed (session 7 low-passes it, which alone lifts seed 1000's n = 30 pair from 0.495 to 0.509 m); and
-# its waypoint, without session 8's acceleration lead.
+# Session 4's swarm.yaml: no spacing margin, the faster approach and the shorter push; and its ω_d, on the raw
+# target speed (session 7 low-passes it, which alone lifts seed 1000's n = 30 pair from 0.495 to 0.509 m).
 SESSION4_SPACING: dict[str, object] = {"scaling.spacing_margin_m": 0.0, "defender.encirclement.approach_limit": 0.2,
                                        "defender.encirclement.separation": 0.7,
-                                       "defender.encirclement.nominal_speed_time_constant": 0.0,
-                                       "defender.encirclement.acceleration_lead": 0.0}
+                                       "defender.encirclement.nominal_speed_time_constant": 0.0}
 
 
 @pytest.mark.parametrize(("n", "seed", "seconds"), [(10, 1005, 8.0), (30, 1000, 8.0)])

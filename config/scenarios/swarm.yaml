@@ -27,6 +27,11 @@ defender:
     # 0.50–0.52 m; 0.3 → 0.55 on seeds 1000–1009, worst-run Phase-1 distance n = 10 / 30 0.579 / 0.520 → 0.605 /
     # 0.569 m, formation error 1.90 / 2.29° → 2.17 / 2.44°; n = 100 seeds 1000–1001 0.511 / 0.529 → 0.560 / 0.565 m)
     closing_floor: 0.55
+    # s²: off (paper: 0.15). The lead removes the phase shifts of a common lag of a few cm, which at the scaled radii
+    # (0.97 m at n = 10, 2.87 m at 30) are a fraction of a degree, and adds each Defender's own velocity-noise
+    # jitter: tuning seeds 1000–1009, with / without, Phase-1 formation error n = 10 / 30 2.16 / 2.43° against
+    # 2.10 / 2.42°, worst-run Phase-1 distance 0.587 / 0.534 m against 0.602 / 0.549 m.
+    acceleration_lead: 0.0
   phase_filter:
     radial_band: 0.95     # m: neighbours on the circle only (not those still flying round outside it)
   flocking:
