@@ -225,12 +225,12 @@ class EncirclementParams:
     # the paper's waypoint). A position loop lags an accelerating target by ~a/ω_n², alike for every Defender
     # (one target), which shifts them all the same way and so moves each one's phase differently: the
     # formation's gaps open and close with every start, stop and turn, and the phase law, which sees that as
-    # spacing error, overshoots once the loop catches up. Closed loop, paper, seeds 1000–1049 (lead s², τ s):
-    # Phase-1 formation error 6.20° → 5.40° (0.15, 0.07), 5.51° (0.10, 0.07), 5.53° (0.22, 0.07); Phase-1 gap
-    # RMSE 3.01° → 2.95°, Phase 2 2.52° → 2.55°, target RMSE, containment, collisions unchanged; ``loss``
-    # seeds 1040–1119: re-spacing mean 3.87 → 3.22 s, 90th percentile 6.73 → 4.54 s, max 13.9 → 11.3 s.
-    # Leading by the derivative of the whole feed-forward (v_t plus the phase law's ω ρ) instead: Phase 2 gap
-    # RMSE 2.72°, the neighbours' rate corrections become position kicks.
+    # spacing error, overshoots once the loop catches up. Closed loop, paper, seeds 1000–1049: Phase-1 formation
+    # error 6.20° → 5.40°, Phase-1 gap RMSE 3.01° → 2.96°, Phase 2 2.52° → 2.56°, target RMSE, containment,
+    # collisions unchanged; ``loss`` seeds 1040–1119: re-spacing mean 3.87 → 3.25 s, 90th percentile 6.73 →
+    # 4.53 s, max 13.9 → 11.3 s. With an earlier form of the estimate (7 % less gain), lead 0.10 / 0.22 s²: 5.51° /
+    # 5.53°, τ 0.05–0.2 s flat within 0.3° (4 seeds). Leading by the derivative of the whole feed-forward (v_t
+    # plus the phase law's ω ρ) instead: Phase-2 gap RMSE 2.72°, the neighbours' rate corrections become kicks.
     acceleration_lead: float = 0.15
     acceleration_time_constant: float = 0.07
 
