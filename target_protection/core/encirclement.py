@@ -28,8 +28,8 @@ gaps open and close with every start, stop and turn, and the phase law, which ta
 overshoots once the loops catch up: the 3-Defender ring's formation error is ~5° RMS in steady state, ~30 %
 less with vehicles 2.5× stiffer (ω_n 10 rad/s) and 3× the acceleration. The brain therefore moves the
 waypoint by ``acceleration_lead`` times the target's acceleration, estimated from its filtered velocity
-(:func:`acceleration_lead`; numbers in EncirclementParams). Only v_t's derivative: the derivative of the whole feed-forward would turn every phase-law
-correction into a position kick (Phase-2 gap RMSE 2.52° → 2.72°).
+(:func:`acceleration_lead`; numbers in EncirclementParams). Only v_t's derivative: the derivative of the
+whole feed-forward would turn every phase-law correction into a position kick (Phase-2 gap RMSE 2.52° → 2.72°).
 
 Phase law (decision, SPEC §5.1):
 
