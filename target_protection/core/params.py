@@ -229,8 +229,9 @@ class EncirclementParams:
     # error 6.20° → 5.40°, Phase-1 gap RMSE 3.01° → 2.96°, Phase 2 2.52° → 2.56°, target RMSE, containment,
     # collisions unchanged; ``loss`` seeds 1040–1119: re-spacing mean 3.87 → 3.25 s, 90th percentile 6.73 →
     # 4.53 s, max 13.9 → 11.3 s. With an earlier form of the estimate (7 % less gain), lead 0.10 / 0.22 s²: 5.51° /
-    # 5.53°, τ 0.05–0.2 s flat within 0.3° (4 seeds). Leading by the derivative of the whole feed-forward (v_t
-    # plus the phase law's ω ρ) instead: Phase-2 gap RMSE 2.72°, the neighbours' rate corrections become kicks.
+    # 5.53°; τ 0.15 s against 0.07 s (lead 0.25 s², seeds 1000–1003, steady state): 5.47° / 5.13°. Leading by the
+    # derivative of the whole feed-forward (v_t plus the phase law's ω ρ) instead: Phase-2 gap RMSE 2.72°, the
+    # neighbours' rate corrections become position kicks.
     acceleration_lead: float = 0.15
     acceleration_time_constant: float = 0.07
 
