@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import inspect
 import math
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import get_type_hints
@@ -15,7 +16,7 @@ import pytest
 import target_protection.core as core
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.params import DefenderParams
-from target_protection.core.types import Odometry, Phase, SensorScan
+from target_protection.core.types import Command, Odometry, Phase, SensorScan
 from target_protection.sim.scenario import load_scenario
 from target_protection.sim.world import World
 
@@ -85,18 +86,12 @@ def test_commands_follow_a_moved_odometry_frame() -> None:
     assert original.phase is Phase.PHASE1
 
 
-def test_a_runtime_change_acts_as_if_the_brain_had_started_with_it() -> None:
-    """reconfigure() with a new k_φ gives exactly the commands of a brain built with it (derived state, such
-    as the gain the gap filter predicts the neighbours' phase law with, follows the parameters)."""
-    scenario = load_scenario("paper")
-    changed = replace(scenario.defender, encirclement=replace(scenario.defender.encirclement, k_phi=1.2))
-    world = World(scenario, seed=1)
-    brains = {name: DefenderBrain(changed) for name in world.defender_names}
-    shadow = DefenderBrain(scenario.defender)
-    shadow.reconfigure(changed)
-    name = world.defender_names[0]
-    with_two_neighbours = 0
-    for _ in range(1500):  # 15 s: takeoff and encirclement of Target 1
+def _shadowed_ticks(world: World, brains: dict[str, DefenderBrain], name: str, shadow: DefenderBrain,
+                    ticks: int) -> Iterator[tuple[float, Command | None, Command | None]]:
+    """``ticks`` world steps under the commands of ``brains``, with ``shadow`` fed Defender ``name``'s own inputs
+    alongside (its commands go nowhere). Yields (t, the shadow's command, ``name``'s command) before each step;
+    a change the caller makes to the shadow then acts from the next tick."""
+    for _ in range(ticks):
         commands = {}
         for other, brain in brains.items():
             brain.on_odometry(world.odometry(other))
@@ -108,12 +103,26 @@ def test_a_runtime_change_acts_as_if_the_brain_had_started_with_it() -> None:
         shadow.on_odometry(world.odometry(name))
         for scan in world.scans(name):
             shadow.on_scan(scan)
-        mirrored = shadow.step(world.t)
-        assert (mirrored is None) == (name not in commands)
-        if mirrored is not None:
-            np.testing.assert_array_equal(mirrored.position, commands[name].position)
-        with_two_neighbours += shadow.gap_filter.n_neighbours == 2
+        yield world.t, shadow.step(world.t), commands.get(name)
         world.step(commands)
+
+
+def test_a_runtime_change_acts_as_if_the_brain_had_started_with_it() -> None:
+    """reconfigure() with a new k_φ gives exactly the commands of a brain built with it (derived state, such
+    as the gain the gap filter predicts the neighbours' phase law with, follows the parameters)."""
+    scenario = load_scenario("paper")
+    changed = replace(scenario.defender, encirclement=replace(scenario.defender.encirclement, k_phi=1.2))
+    world = World(scenario, seed=1)
+    brains = {name: DefenderBrain(changed) for name in world.defender_names}
+    shadow = DefenderBrain(scenario.defender)
+    shadow.reconfigure(changed)
+    with_two_neighbours = 0
+    # 15 s: takeoff and encirclement of Target 1
+    for _, mirrored, original in _shadowed_ticks(world, brains, world.defender_names[0], shadow, 1500):
+        assert (mirrored is None) == (original is None)
+        if mirrored is not None and original is not None:
+            np.testing.assert_array_equal(mirrored.position, original.position)
+        with_two_neighbours += shadow.gap_filter.n_neighbours == 2
     assert with_two_neighbours > 500
 
 
@@ -126,29 +135,15 @@ def test_the_acceleration_lead_switched_off_and_on_at_run_time_starts_afresh() -
     on = replace(off, encirclement=replace(off.encirclement, acceleration_lead=0.15))
     world = World(scenario, seed=2)
     brains = {name: DefenderBrain(off) for name in world.defender_names}
-    name = world.defender_names[0]
     shadow = DefenderBrain(on)
     offsets: list[tuple[float, float]] = []  # (t, horizontal distance of the shadow's waypoint from the brain's)
-    for _ in range(1300):
-        if world.t == pytest.approx(8.0):
+    for t, mirrored, original in _shadowed_ticks(world, brains, world.defender_names[0], shadow, 1300):
+        if mirrored is not None and original is not None and shadow.phase is Phase.PHASE1:
+            offsets.append((t, float(np.hypot(*(mirrored.position - original.position)[:2]))))
+        if t == pytest.approx(7.99):  # from the 8 s tick on
             shadow.reconfigure(off)
-        if world.t == pytest.approx(11.0):
+        if t == pytest.approx(10.99):
             shadow.reconfigure(on)
-        commands = {}
-        for other, brain in brains.items():
-            brain.on_odometry(world.odometry(other))
-            for scan in world.scans(other):
-                brain.on_scan(scan)
-            command = brain.step(world.t)
-            if command is not None:
-                commands[other] = command
-        shadow.on_odometry(world.odometry(name))
-        for scan in world.scans(name):
-            shadow.on_scan(scan)
-        mirrored = shadow.step(world.t)
-        if mirrored is not None and shadow.phase is Phase.PHASE1:
-            offsets.append((world.t, float(np.hypot(*(mirrored.position - commands[name].position)[:2]))))
-        world.step(commands)
     table = np.array(offsets)
     t, offset = table[:, 0], table[:, 1]
     assert offset[(t > 3.0) & (t < 7.9)].max() > 0.005  # the lead acts
