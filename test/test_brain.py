@@ -128,8 +128,8 @@ def test_a_runtime_change_acts_as_if_the_brain_had_started_with_it() -> None:
 
 def test_the_acceleration_lead_switched_off_and_on_at_run_time_starts_afresh() -> None:
     """A shadow of one Defender with the lead differs from it (lead off, driving the world) by exactly the lead:
-    on for 6 s, off for 3 s (the offset is 0), then on again without a jump (no derivative against the
-    velocity of 3 s before)."""
+    on for the first 8 s, off for 3 s (the offset is 0), then on again without a jump (no derivative against
+    the velocity of 3 s before)."""
     scenario = load_scenario("paper")
     off = replace(scenario.defender, encirclement=replace(scenario.defender.encirclement, acceleration_lead=0.0))
     on = replace(off, encirclement=replace(off.encirclement, acceleration_lead=0.15))

@@ -552,6 +552,7 @@ class DefenderBrain:
             radius = self._collapse_radius
         gaps = self.gap_filter.gaps if self.gap_filter.initialized and self.gap_filter.n_neighbours > 0 else None
         velocity_xy = centre.velocity_xy
+        vx, vy = velocity_xy.tolist()  # m/s, once for ω_d's speed and the lead
         result = encircle(
             own.position,
             centre.position,
@@ -566,15 +567,14 @@ class DefenderBrain:
             reference_phase=self._reference_phase,
             push=self.flocking.separation(enc.separation),  # scale (swarm-N): safety margin to neighbours
             radius_floor=self.flocking.join_floor(own.position[:2], centre.position[:2], enc.join_clearance),
-            nominal_speed=self._low_passed_speed(math.hypot(*velocity_xy.tolist())),
+            nominal_speed=self._low_passed_speed(math.hypot(vx, vy)),
         )
         self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
         self._reference_phase = result.reference_phase
         position, velocity = result.position, result.velocity
         if enc.acceleration_lead > 0.0:
-            target_velocity = (float(velocity_xy[0]), float(velocity_xy[1]))
             (lead_x, lead_y), self._smoothed_velocity = acceleration_lead(
-                target_velocity, self._smoothed_velocity or target_velocity, self.params.dt,
+                (vx, vy), self._smoothed_velocity or (vx, vy), self.params.dt,
                 enc.acceleration_time_constant, enc.acceleration_lead)
             position = position + np.array((lead_x, lead_y, 0.0))
         else:  # switched off at run time: a later switch-on must not differentiate against a stale velocity
