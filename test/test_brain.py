@@ -196,3 +196,65 @@ def test_invalid_parameters_are_refused() -> None:
     params = DefenderParams()
     with pytest.raises(ParameterError, match=r"encirclement\.k_phi"):
         DefenderBrain(replace(params, encirclement=replace(params.encirclement, k_phi=-1.0)))
+
+
+def test_the_control_period_is_the_time_since_the_last_tick() -> None:
+    from target_protection.core.brain import MAX_CONTROL_STEP_S, control_period
+
+    assert control_period(None, 3.0, 0.01) == 0.01
+    assert control_period(0.34, 0.35, 0.01) == 0.01  # 0.35 − 0.34 = 0.010000000000000009: the simulator's tick
+    assert control_period(1.0, 1.02, 0.01) == pytest.approx(0.02)  # a sample lost
+    assert control_period(1.0, 1.5, 0.01) == MAX_CONTROL_STEP_S  # a pause integrates as one bounded step
+
+
+def test_a_defender_stepped_at_half_the_rate_commands_the_same_waypoints() -> None:
+    """Two copies of a Defender encircling Target 1 get the same odometry stream and scans for 1 s, but one
+    only every other odometry sample (a node whose samples are lost): its integrators advance by the time
+    that passed, so its waypoints stay where the full-rate copy's are: within 7.6 mm (with the nominal period
+    per tick they fell up to 6.9 cm behind within that second)."""
+    import copy
+
+    scenario = load_scenario("paper")
+    world = World(scenario, seed=1)
+    brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
+    name = world.defender_names[0]
+    full = half = None
+    gaps: list[float] = []
+    for k in range(1100):
+        commands = {}
+        for other, brain in brains.items():
+            odometry, scans = world.odometry(other), world.scans(other)
+            brain.on_odometry(odometry)
+            for scan in scans:
+                brain.on_scan(scan)
+            command = brain.step(world.t)
+            if command is not None:
+                commands[other] = command
+            if other != name:
+                continue
+            if k == 1000:  # 10 s in: Phase 1, ring formed
+                full, half = copy.deepcopy(brain), copy.deepcopy(brain)
+            elif full is not None and half is not None:
+                full.on_odometry(odometry)
+                for scan in scans:
+                    full.on_scan(scan)
+                mine = full.step(world.t)
+                if k % 2 == 0:
+                    half.on_odometry(odometry)
+                    for scan in scans:
+                        half.on_scan(scan)
+                    other_command = half.step(world.t)
+                    assert mine is not None and other_command is not None
+                    gaps.append(float(np.hypot(*(mine.position - other_command.position)[:2])))
+        world.step(commands)
+    assert half is not None and half.phase is Phase.PHASE1
+    assert max(gaps) < 0.01, max(gaps)
+
+
+def test_a_repeated_tick_integrates_nothing() -> None:
+    brain = DefenderBrain(DefenderParams())
+    brain.on_odometry(Odometry(1.0, np.zeros(3), np.eye(3), np.zeros(3)))
+    brain.on_scan(SensorScan(1.0, np.array([1.0, 0.0, -0.5]), None, np.zeros((0, 3))))
+    first = brain.step(1.0)
+    assert brain.step(1.0) is first and brain.step(0.999) is first
+    assert brain.counters["step_not_after_last"] == 2

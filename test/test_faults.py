@@ -213,8 +213,9 @@ def test_spoofed_target_2_single_and_bursts_never_leave_phase_1_and_the_stream_i
     assert metrics["rejected_inputs_total"]["target_ground.gated"] == sum(gated.values())
     assert all(counts.get("target_ground.reinitialized", 0) == 0 for counts in rejected.values())
     assert all(rmse < 0.03 for rmse in metrics["phases"]["phase1"]["target_rmse_m"].values())
-    # The fake Target 2 reports (no real one here) reach the Target 2 filter's own, namespaced counters.
-    assert all(counts["intruder.initialized"] == 1 for counts in rejected.values())
+    # The fake Target 2 reports (no real one here) reach the Target 2 filter's own, namespaced counters: the
+    # three bursts (10, 15, 20 s) lie more than the lost timeout apart, so each starts a track afresh.
+    assert all(counts["intruder.initialized"] == 3 for counts in rejected.values())
     assert metrics["respacing_time_s"] is None  # no loss
     # The same schedule without the stream: (almost) nothing gated, so the counts are the ghosts'.
     clean, _ = _spoof_run({"sensors.spoof.ground_stream_s": None})

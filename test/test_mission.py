@@ -454,7 +454,9 @@ def test_a_steady_fake_counts_only_once_the_track_took_it(attacker: Callable[[fl
 def test_a_teleporting_intruder_ghost_never_counts_three_times() -> None:
     """No real attacker; for 10 s every scan reports one at a fresh random place inside the yellow zone: the
     first starts a track, which gates the ones after it (they never agree with it, nor with each other, so it
-    never restarts either), and the Defender stays in Phase 1."""
+    never restarts on them), and the Defender stays in Phase 1. With nothing accepted for the lost timeout
+    (2 s) the brain drops the track and the next ghost starts one afresh: one accepted report per 2 s, never
+    the three in a row a detection needs."""
     def ghost(t: float, rng: np.random.Generator) -> np.ndarray:
         radius, bearing = 3.2 * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
         return GROUND + np.array([radius * math.cos(bearing), radius * math.sin(bearing), 0.6])
@@ -462,7 +464,9 @@ def test_a_teleporting_intruder_ghost_never_counts_three_times() -> None:
     brain = hover_run(lambda t, rng: ghost(t, rng) if t >= 2.0 - 1e-9 else None, 12.0, 2)
     assert detections(brain) == [] and brain.phase is Phase.PHASE1
     counts = brain.intruder.counters
-    assert counts["initialized"] == 1 and counts["reinitialized"] == 0 and counts["gated"] >= 95
+    timeout = DefenderParams().mission.intruder_lost_timeout_s
+    assert counts["reinitialized"] == 0 and counts["gated"] >= 90
+    assert 2 <= counts["initialized"] <= 1 + math.ceil(10.0 / timeout)
 
 
 def test_a_real_attackers_reports_are_accepted_and_detected_three_scans_in() -> None:

@@ -52,6 +52,10 @@ ROTATION_TOLERANCE = 1e-4
 """Odometry rotations must be orthonormal and right-handed to this (a quaternion's rounding is ~1e-16)."""
 MAX_ODOMETRY_GAP_S = 1.0
 """s: an odometry stamp this far past the last accepted one is refused until a second sample confirms it."""
+MAX_CONTROL_STEP_S = 0.1
+"""s: the longest interval one tick integrates over (after a pause of the odometry); explicit steps stay stable."""
+PERIOD_SNAP_S = 1e-6
+"""s: an interval within this of the nominal control period is taken as exactly it (the rounding of k/f)."""
 _SPREAD_ABOVE_M = 0.15  # m above the start: from here TAKEOFF already spreads on the circle
 _ENCIRCLED = {Phase.TAKEOFF: "ground", Phase.PHASE1: "ground", Phase.PHASE2: "intruder",
               Phase.NEUTRALIZATION: "intruder", Phase.DONE: "intruder"}
@@ -71,6 +75,17 @@ class Telemetry:
     n_neighbours: int
     radius: float  # commanded encirclement radius, m (NaN outside encirclement)
     omega: float  # commanded angular rate around the target, rad/s (NaN outside encirclement)
+
+
+def control_period(last: float | None, t: float, nominal: float) -> float:
+    """The interval (s) a tick at ``t`` integrates over after one at ``last`` (None: the first tick): the time
+    between them, which a node stepping at each accepted odometry sample sees stretch when one is dropped
+    or late; exactly ``nominal`` at the first tick and within :data:`PERIOD_SNAP_S` of it (the simulator's
+    k/f ticks differ from it by rounding), at most :data:`MAX_CONTROL_STEP_S`."""
+    if last is None:
+        return nominal
+    elapsed = t - last
+    return nominal if abs(elapsed - nominal) <= PERIOD_SNAP_S else min(elapsed, MAX_CONTROL_STEP_S)
 
 
 def _neighbour_law_gain(params: DefenderParams) -> float:
@@ -96,6 +111,7 @@ class DefenderBrain:
         self.mission = PhaseManager(params.mission, params.encirclement.r_min, params.flocking.arrival_factor)
         self.counters = Counters()
         self._measurement_cov = params.target_ground.measurement_std**2 * np.eye(3)
+        self._intruder_measurement_cov = params.target_aerial.measurement_std**2 * np.eye(3)
         self._odometry: deque[Odometry] = deque()
         self._last_intruder_seen: float | None = None
         self._own_rate = 0.0
@@ -108,6 +124,8 @@ class DefenderBrain:
         self._collapse_radius: float | None = None
         self._collapse_rate = 0.0  # m/s: the neutralization collapse's current rate
         self._last_command: Command | None = None
+        self._last_step: float | None = None  # s: time of the last tick that computed a command
+        self._period = params.dt  # s: the interval the current tick integrates over (control_period)
         self.last_ground_update: UpdateResult | None = None
         self._pending_jump: float | None = None  # stamp of an odometry sample refused as a time jump
         self._scan_stamps: deque[float] = deque()  # capture stamps of the scans processed, in arrival order
@@ -183,7 +201,8 @@ class DefenderBrain:
         intruder_measured = intruder_update = None
         if intruder_rel is not None:
             measured = intruder_rel + p
-            intruder_update = self.intruder.update(scan.stamp, measured, N)
+            N_intruder = R.dot(self._intruder_measurement_cov).dot(R.T)  # each profile's own σ
+            intruder_update = self.intruder.update(scan.stamp, measured, N_intruder)
             if intruder_update.accepted:
                 intruder_measured = measured
                 seen = self._last_intruder_seen  # a late scan must not make the last sighting older
@@ -216,9 +235,11 @@ class DefenderBrain:
         """Control tick at time ``t`` (s): predict, decide, command (every tick once odometry has
         arrived, so that a node publishes one set-point per odometry sample; None before).
 
-        A ``t`` that is not finite (``step_non_finite_time``) or more than :data:`MAX_ODOMETRY_GAP_S`
-        from the last accepted odometry stamp (``step_time_jump``) is counted and changes nothing:
-        the last command is returned (None if there is none yet).
+        A ``t`` that is not finite (``step_non_finite_time``), more than :data:`MAX_ODOMETRY_GAP_S`
+        from the last accepted odometry stamp (``step_time_jump``) or not after the last tick
+        (``step_not_after_last``) is counted and changes nothing: the last command is returned (None if
+        there is none yet). Integrators (gap prediction, low-passes, collapse, flocking) advance by the
+        time since the last tick (:func:`control_period`).
         """
         if not self._odometry:
             return None
@@ -226,7 +247,12 @@ class DefenderBrain:
         if not abs(t - own.stamp) <= MAX_ODOMETRY_GAP_S:  # also False for NaN
             self.counters.add("step_time_jump" if math.isfinite(t) else "step_non_finite_time")
             return self._last_command
-        dt = self.params.dt
+        last = self._last_step
+        if last is not None and not t > last:
+            self.counters.add("step_not_after_last")  # a repeated tick must not integrate twice
+            return self._last_command
+        dt = self._period = control_period(last, t, self.params.dt)
+        self._last_step = t
         self.ground.predict(t)
         self.intruder.predict(t)
         ground, intruder = self._estimates()
@@ -366,6 +392,9 @@ class DefenderBrain:
             self._last_intruder_seen is None
             or t - self._last_intruder_seen > self.params.mission.intruder_lost_timeout_s
         ):
+            # Lost: a track coasting on since would gate the fixes of a return (out of range or view, then
+            # back), which would need a lost track's restart before they count; the next fix starts afresh.
+            self.intruder.reset()
             intruder = None
         hover = self._hover_height(ground)
         inputs = MissionInputs(
@@ -494,10 +523,10 @@ class DefenderBrain:
 
     def _low_passed_speed(self, speed: float) -> float:
         """The encircled target's speed (m/s) low-passed for ω_d (encirclement.nominal_speed_time_constant),
-        one control period per call; restarted at ``speed`` when the encircled centre changes."""
+        over the tick's period per call; restarted at ``speed`` when the encircled centre changes."""
         time_constant = self.params.encirclement.nominal_speed_time_constant
         if self._nominal_speed is not None:
-            speed = low_passed(self._nominal_speed, speed, self.params.dt, time_constant)
+            speed = low_passed(self._nominal_speed, speed, self._period, time_constant)
         self._nominal_speed = speed
         return speed
 
@@ -528,8 +557,8 @@ class DefenderBrain:
             rim_x, rim_y = self.flocking.rim_goal(own.position[:2], goal.position[:2], enc.r_min)
             goal_point = np.array([rim_x, rim_y, goal.position[2] + height])
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
-            flock = self.flocking.command(self.params.dt, own.velocity, goal_point - own.position, goal_velocity)
-            return Command(t, own.position + flock.velocity * self.params.dt, flock.velocity, yaw)
+            flock = self.flocking.command(self._period, own.velocity, goal_point - own.position, goal_velocity)
+            return Command(t, own.position + flock.velocity * self._period, flock.velocity, yaw)
         around_ground = _ENCIRCLED.get(phase) == "ground"
         centre = ground if around_ground else intruder
         if centre is None:
@@ -548,7 +577,7 @@ class DefenderBrain:
             self._collapse_rate = collapse_rate(self._collapse_radius, breach_time, neutralization,
                                                 self._collapse_rate)
             self._collapse_radius = max(neutralization.r_stop,
-                                        self._collapse_radius - self._collapse_rate * self.params.dt)
+                                        self._collapse_radius - self._collapse_rate * self._period)
             radius = self._collapse_radius
         gaps = self.gap_filter.gaps if self.gap_filter.initialized and self.gap_filter.n_neighbours > 0 else None
         velocity_xy = centre.velocity_xy
@@ -559,7 +588,7 @@ class DefenderBrain:
             velocity_xy,
             gaps,
             enc,
-            self.params.dt,
+            self._period,
             height,
             radius=radius,
             n_defenders=self.gap_filter.n_neighbours + 1 if gaps is not None else None,
@@ -574,7 +603,7 @@ class DefenderBrain:
         position, velocity = result.position, result.velocity
         if enc.acceleration_lead > 0.0:
             (lead_x, lead_y), self._smoothed_velocity = acceleration_lead(
-                (vx, vy), self._smoothed_velocity or (vx, vy), self.params.dt,
+                (vx, vy), self._smoothed_velocity or (vx, vy), self._period,
                 enc.acceleration_time_constant, enc.acceleration_lead)
             position = position + np.array((lead_x, lead_y, 0.0))
         else:  # switched off at run time: a later switch-on must not differentiate against a stale velocity

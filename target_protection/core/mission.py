@@ -144,7 +144,7 @@ class PhaseManager:
     def update(self, inputs: MissionInputs) -> Transition | None:
         """Advance the state machine by one tick; return the transition taken, if any."""
         if inputs.scan and inputs.intruder_measured is not None:
-            self._last_seen = inputs.t
+            self._last_seen = max(self._last_seen, inputs.t)  # a late scan's stamp must not make it older
         phase = self.phase
         if phase is Phase.TAKEOFF:
             return self._go(inputs.t, Phase.PHASE1, TAKEOFF_COMPLETE) if inputs.takeoff_complete else None
@@ -154,7 +154,6 @@ class PhaseManager:
             return None
         if phase is Phase.PHASE1 or self.returning:
             if self._detected(inputs):
-                self._last_seen = inputs.t
                 return self._go(inputs.t, Phase.TRANSITION, ATTACK)
             if phase is Phase.TRANSITION and inputs.target_ground_xy is not None \
                     and _horizontal_distance(inputs.own_position, inputs.target_ground_xy) <= self.arrival_radius:
