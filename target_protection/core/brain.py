@@ -247,11 +247,11 @@ class DefenderBrain:
         if not abs(t - own.stamp) <= MAX_ODOMETRY_GAP_S:  # also False for NaN
             self.counters.add("step_time_jump" if math.isfinite(t) else "step_non_finite_time")
             return self._last_command
-        last = self._last_step
-        if last is not None and not t > last:
+        previous = self._last_step
+        if previous is not None and not t > previous:
             self.counters.add("step_not_after_last")  # a repeated tick must not integrate twice
             return self._last_command
-        dt = self._period = control_period(last, t, self.params.dt)
+        dt = self._period = control_period(previous, t, self.params.dt)
         self._last_step = t
         self.ground.predict(t)
         self.intruder.predict(t)
