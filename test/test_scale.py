@@ -113,6 +113,19 @@ def test_red_zone_covers_the_longer_collapse_and_yellow_zone_the_longer_flight()
         assert (d.flocking.arrival_factor - 1.0) * d.encirclement.r_min >= d.flocking.spacing - 1e-12
 
 
+def test_an_override_the_rule_would_replace_is_refused() -> None:
+    """k_phi is derived (kappa (2π/n)²): set on a scaled scenario it was silently replaced; now it is refused
+    with its key, and it is taken as given with the rule off."""
+    with pytest.raises(ParameterError) as info:
+        load_scenario("swarm-10", {"defender.encirclement.k_phi": 1.5})
+    assert info.value.key == "defender.encirclement.k_phi" and "scaling.kappa" in str(info.value)
+    with pytest.raises(ParameterError):
+        load_scenario("swarm-10", {"defender.encirclement": {"k_phi": 1.5}})
+    assert load_scenario("swarm-10", {"defender.encirclement.k_phi": 1.5, "scaling.enabled": False}
+                         ).defender.encirclement.k_phi == 1.5
+    assert load_scenario("paper", {"defender.encirclement.k_phi": 1.5}).defender.encirclement.k_phi == 1.5
+
+
 def test_any_n_by_parameter_rescales_and_bad_rules_are_refused() -> None:
     fifty = load_scenario("swarm-10", {"n_defenders": 50})
     assert fifty.n_defenders == 50

@@ -220,6 +220,11 @@ def spawn_radius(n: int, layout: LayoutParams, radius: float) -> float:
     return max(layout.spawn_radius_m, radius, needed)
 
 
+DERIVED_BY_SCALING = ("defender.encirclement.k_phi",)
+"""Keys the scaling rule replaces outright: an override of one is refused while the rule is on (the lengths it
+grows, r_min and the zones, and the angles it shrinks are taken as the configured bases)."""
+
+
 def apply_scaling(scenario: Scenario) -> Scenario:
     """The scenario sized for its n Defenders by its ``scaling`` rule (unchanged if the rule is off).
 
@@ -407,13 +412,22 @@ def parse_overrides(items: Sequence[str]) -> dict[str, object]:
 def load_scenario(name_or_path: str, overrides: Mapping[str, object] | None = None) -> Scenario:
     """Load, inherit, override and validate a scenario.
 
-    ``name_or_path``: a bare name (``paper``) or a YAML path. ``overrides``: dotted keys applied last.
+    ``name_or_path``: a bare name (``paper``) or a YAML path. ``overrides``: dotted keys applied last, before
+    the scaling rule (:func:`apply_scaling`), which refuses those it would replace (:data:`DERIVED_BY_SCALING`).
     The scenario is named after its file unless the file sets ``name``.
     Raises :class:`FileNotFoundError` for an unknown scenario, :class:`ParameterError` for bad content.
     """
     path = resolve_scenario(name_or_path)
     data = _read(path, ())
     data.setdefault("name", path.stem)
-    if overrides:
-        data = deep_merge(data, dotted_to_nested(overrides))
-    return apply_scaling(from_mapping(Scenario, data))
+    nested = dotted_to_nested(overrides) if overrides else {}
+    scenario = from_mapping(Scenario, deep_merge(data, nested))
+    if scenario.scaling.enabled:
+        for key in DERIVED_BY_SCALING:
+            node: Any = nested
+            for part in key.split("."):
+                node = node.get(part) if isinstance(node, Mapping) else None
+            if node is not None:
+                raise ParameterError(key, "is derived by the scaling rule (kappa (2π/n)²) and would be replaced: "
+                                          "set scaling.kappa, or scaling.enabled=false")
+    return apply_scaling(scenario)
