@@ -74,7 +74,7 @@ class Telemetry:
     gaps: tuple[float, float] | None  # (d_ahead, d_behind), rad
     n_neighbours: int
     radius: float  # commanded encirclement radius, m (NaN outside encirclement)
-    omega: float  # commanded angular rate around the target, rad/s (NaN outside encirclement)
+    omega: float  # commanded angular rate around the target, rad/s (0 before an encirclement command about it)
 
 
 def control_period(last: float | None, t: float, nominal: float) -> float:
@@ -114,7 +114,7 @@ class DefenderBrain:
         self._intruder_measurement_cov = params.target_aerial.measurement_std**2 * np.eye(3)
         self._odometry: deque[Odometry] = deque()
         self._last_intruder_seen: float | None = None
-        self._own_rate = 0.0
+        self._commanded_rate = 0.0  # rad/s: ω_i of the last encirclement command (0 before one about the centre)
         self._nominal_rate = 0.0
         self._radius = math.nan
         self._reference_phase: float | None = None  # integrated waypoint phase of the encirclement, rad
@@ -258,7 +258,7 @@ class DefenderBrain:
         ground, intruder = self._estimates()
         if self.gap_filter.initialized:
             centre = ground if _ENCIRCLED.get(self.mission.phase) == "ground" else intruder
-            own_rate = own_angular_rate(own, centre, self._own_rate, self.params.phase_filter.min_radius)
+            own_rate = own_angular_rate(own, centre, self._commanded_rate, self.params.phase_filter.min_radius)
             self.gap_filter.predict(dt, own_rate, self._nominal_rate, self._neighbour_law_gain)
         self._advance_mission(t, False, None, own.position, ground, intruder)
         command = self._command(t, own, ground, intruder)
@@ -278,7 +278,7 @@ class DefenderBrain:
         intruder = self.intruder.estimate() if self.intruder.initialized else None
         gaps = self.gap_filter.gaps if self.gap_filter.initialized else None
         return Telemetry(t, self.mission.phase, ground, intruder, gaps, self.gap_filter.n_neighbours,
-                         self._radius, self._own_rate)
+                         self._radius, self._commanded_rate)
 
     @property
     def phase(self) -> Phase:
@@ -415,7 +415,7 @@ class DefenderBrain:
         if _ENCIRCLED.get(transition.to_phase) != _ENCIRCLED.get(before):
             self.gap_filter.reset()  # gaps are measured around another centre now
             self._reference_phase = self._nominal_speed = self._smoothed_velocity = None
-            self._own_rate = self._nominal_rate = 0.0
+            self._commanded_rate = self._nominal_rate = 0.0
         if transition.to_phase in (Phase.TRANSITION, Phase.PHASE1):
             self.flocking.reset()
         if transition.to_phase is Phase.NEUTRALIZATION:
@@ -598,7 +598,7 @@ class DefenderBrain:
             radius_floor=self.flocking.join_floor(own.position[:2], centre.position[:2], enc.join_clearance),
             nominal_speed=self._low_passed_speed(math.hypot(vx, vy)),
         )
-        self._own_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
+        self._commanded_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
         self._reference_phase = result.reference_phase
         position, velocity = result.position, result.velocity
         if enc.acceleration_lead > 0.0:

@@ -236,7 +236,7 @@ class Flocking:
         self._elapsed = 0.0
         self._reference: tuple[float, float, float] | None = None
         self._rank_bearing: float | None = None  # rad in odom: the swarm's bearing from the goal, latched
-        self._rank: tuple[float, int, int] | None = None  # (scan stamp, own rank, Defenders seen + 1)
+        self._rank: tuple[float, float, float] | None = None  # (scan stamp s, own slot rad, its span rad)
         self._rank_radius = math.nan  # m: the radius of the latest rim_goal
 
     @property

@@ -103,8 +103,9 @@ class TargetFilterParams:
 
 
 def _aerial_filter() -> TargetFilterParams:
-    """Target 2 profile: covariance relaxation of x, y and z_g (SPEC §3, paper §III-C): position noise
-    twice the ground profile's and z_g 700× (the attacker's altitude steps), no ZUPT. Tuned on seeds
+    """Target 2 profile: covariance relaxation of x, y and z_g (SPEC §3, paper §III-C): position noise σ
+    three times the ground profile's (0.03 against 0.01 m/√s) and z_g's 700× (the attacker's altitude steps),
+    no ZUPT. Tuned on seeds
     1000–1015 of ``paper`` (Phase 2 RMSE 0.0325 m with (0.1, 0.1, 0.5, 0.5, 0.3, 0.2), 0.0259 m with
     these; max |ε_z| unchanged at 0.055 m) and checked on 1016–1049 (success 34/34). Plausible speed:
     twice the SPEC §7 vehicle limit (1 m/s, as the Defenders'). Re-initialized after 5 gated updates:

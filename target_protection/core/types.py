@@ -30,13 +30,6 @@ class Phase(str, Enum):
     DONE = "DONE"
 
 
-class TargetKind(str, Enum):
-    """Which target a filter tracks; selects its process-noise profile."""
-
-    GROUND = "ground"  # Target 1, the protected vehicle
-    AERIAL = "aerial"  # Target 2, the intruder
-
-
 @dataclass(frozen=True, slots=True)
 class Odometry:
     """Own pose and velocity in the Defender's own ``odom`` frame.

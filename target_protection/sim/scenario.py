@@ -177,7 +177,7 @@ class Scenario:
             layout = replace(layout, min_separation_m=max(layout.min_separation_m, self.scaling.spacing_m))
             layout = replace(layout, spawn_radius_m=spawn_radius(self.n_defenders, layout, radius))
         if self.n_defenders > layout.capacity():
-            gap = self.layout.min_separation_m
+            gap = layout.min_separation_m  # the separation checked (raised to spacing_m by scaling)
             raise ParameterError("layout.spawn_radius_m",
                                  f"too small to place {self.n_defenders} Defenders {gap} m apart")
         unknown = sorted(set(self.loss.names) - set(self.defender_names))

@@ -172,10 +172,6 @@ class OdometryFrame:
         self._block: list[list[float]] = []  # standard normal increments, as floats (cheap to index)
         self._index = 0
 
-    def row(self) -> tuple[float, float, float, float]:
-        """(tx, ty, tz, yaw): the ``odom_from_world`` row."""
-        return (self.tx, self.ty, self.tz, self.yaw)
-
     def to_odom(self, x: float, y: float, z: float) -> tuple[float, float, float]:
         """A world point (m) in this odom frame."""
         c, s = self._c, self._s

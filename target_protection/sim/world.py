@@ -95,7 +95,6 @@ class WorldTruth:
     intruder_present: bool
     intruder_position: FloatArray
     intruder_velocity: FloatArray
-    intruder_mode: str | None
     defender_positions: FloatArray
     defender_velocities: FloatArray
     defender_yaws: FloatArray
@@ -409,7 +408,6 @@ class World:
             intruder_present=intruder is not None,
             intruder_position=points[2],
             intruder_velocity=points[3],
-            intruder_mode=None if intruder is None else intruder.mode.value,
             defender_positions=defenders[:, 0:3],
             defender_velocities=defenders[:, 3:6],
             defender_yaws=defenders[:, 10],
