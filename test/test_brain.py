@@ -258,3 +258,38 @@ def test_a_repeated_tick_integrates_nothing() -> None:
     first = brain.step(1.0)
     assert brain.step(1.0) is first and brain.step(0.999) is first
     assert brain.counters["step_not_after_last"] == 2
+
+
+def test_a_scan_without_the_centre_point_still_measures_the_gaps_about_the_estimate() -> None:
+    """A scan whose Target 1 point is missing (dropped, out of view) but which sees the neighbours updates
+    the gaps about the Target 1 filter's estimate at its stamp; one that sees nobody leaves them alone."""
+    import copy
+
+    scenario = load_scenario("paper")
+    world = World(scenario, seed=1)
+    brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
+    name = world.defender_names[0]
+    scan = None
+    while scan is None or world.t < 10.0:  # Phase 1, ring formed; stop at a tick with a scan
+        commands = {}
+        for other, brain in brains.items():
+            brain.on_odometry(world.odometry(other))
+            scans = world.scans(other)
+            if other == name and world.t >= 10.0 and scans:
+                scan = scans[0]
+                break
+            for delivered in scans:
+                brain.on_scan(delivered)
+            command = brain.step(world.t)
+            if command is not None:
+                commands[other] = command
+        if scan is None:
+            world.step(commands)
+    brain = brains[name]
+    assert brain.phase is Phase.PHASE1 and brain.gap_filter.initialized and len(scan.friendlies) == 2
+    blind = copy.deepcopy(brain)
+    before = brain.gap_filter.state()
+    brain.on_scan(replace(scan, target_ground=None))
+    assert brain.gap_filter.state() != before and brain.gap_filter.counters.counts == blind.gap_filter.counters.counts
+    blind.on_scan(replace(scan, target_ground=None, friendlies=np.zeros((0, 3))))
+    assert blind.gap_filter.state() == before

@@ -212,21 +212,26 @@ class DefenderBrain:
         centre_rel = ground_rel if encircled == "ground" else intruder_rel if encircled == "intruder" else None
         if centre_rel is not None and len(friendlies_rel) == 0:
             self.gap_filter.miss()  # unseen this scan, or alone on the circle once that persists
-        elif centre_rel is not None:
+        elif encircled is not None and len(friendlies_rel):
             gap_params = self.params.phase_filter
-            # The target filter has just taken this scan: its position at the stamp sharpens the centre.
+            # The target filter is at the scan's stamp (predicted to it, and updated if it took the point):
+            # its position there sharpens the centre, or stands in for a point this scan lacks (dropped, or
+            # out of view) while the neighbours are seen.
             centre_filter = self.ground if encircled == "ground" else self.intruder
             estimated = (centre_filter.mean().position - p
                          if centre_filter.initialized and centre_filter.time == scan.stamp else None)
             # A target point far outside its filter's gate (an outlier) must not move the gaps either.
             update = intruder_update if encircled == "intruder" else self.last_ground_update
             refused = update is not None and update.nis > gap_params.centre_outlier_nis  # NaN: not computed
-            centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params, intruder=encircled == "intruder",
-                                                 refused=refused)
-            gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
-                                gap_params.radial_band, centre_std)
-            if gaps is not None:
-                self.gap_filter.update(gaps)
+            if centre_rel is None:
+                centre_rel, refused = estimated, True
+            if centre_rel is not None:
+                centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params,
+                                                     intruder=encircled == "intruder", refused=refused)
+                gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
+                                    gap_params.radial_band, centre_std)
+                if gaps is not None:
+                    self.gap_filter.update(gaps)
         self.flocking.observe(scan.stamp, friendlies_rel)
         self._advance_mission(scan.stamp, True, intruder_measured, pose.position, *self._estimates())
 
