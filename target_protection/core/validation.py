@@ -39,9 +39,18 @@ class ParameterError(ValueError):
         return (type(self), (self.key, self.message))
 
 
+def _yaml_hint(value: object) -> str:
+    """For a string that Python would read as NaN or infinity (``nan``, ``inf``): how YAML spells them."""
+    try:
+        number = float(value) if isinstance(value, str) else 0.0
+    except ValueError:
+        return ""
+    return "" if math.isfinite(number) else " (YAML spells NaN and infinity .nan and .inf)"
+
+
 def _finite(key: str, value: float) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ParameterError(key, f"must be a number, got {value!r}")
+        raise ParameterError(key, f"must be a number, got {value!r}{_yaml_hint(value)}")
     try:
         number = float(value)
     except OverflowError:  # an int beyond float's range
