@@ -12,8 +12,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import yaml
 
 from target_protection import cli
+from target_protection.io.bag import BagError, BagRecorder
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = {"duration_s": 0.2, "intruder.attack_start_s": 0.1}
@@ -26,6 +28,21 @@ def _main(capsys: pytest.CaptureFixture[str], argv: list[str]) -> tuple[int, str
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err + captured.out
     return status, captured.err
+
+
+# ============================================================================================ --force and DIR/bag
+
+
+def test_a_bag_recorder_overwrites_only_when_asked(tmp_path: Path) -> None:
+    path = tmp_path / "bag"
+    BagRecorder(path, ["d1"], "unit", 5).close()
+    with pytest.raises(BagError, match="exists"):
+        BagRecorder(path, ["d1"], "unit", 6)
+    with BagRecorder(path, ["d1"], "unit", 7, overwrite=True):
+        pass
+    metadata = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["custom_data"]["target_protection.seed"] == "7"
+    assert len(list(path.glob("*.mcap"))) == 1
 
 
 # ============================================================================================ NaN in --param

@@ -33,6 +33,7 @@ import io
 import json
 import math
 import re
+import shutil
 import struct
 import time
 import zlib
@@ -196,17 +197,28 @@ class _Writer(Writer):
 _BATCH = 512  # messages buffered before they go to the writer
 
 
+def remove_bag(path: str | Path) -> None:
+    """Remove what is at ``path`` (a bag folder, or a file or symlink there), if anything: only that."""
+    target = Path(path)
+    if target.is_symlink() or (target.exists() and not target.is_dir()):
+        target.unlink()
+    elif target.exists():
+        shutil.rmtree(target)
+
+
 class BagRecorder:
     """A rosbag2 directory being written with every topic of the table for ``defenders``.
 
-    ``path`` must not exist. ``scenario_name``, ``seed`` and ``params`` (the Defenders' parameters, so
+    ``path`` must not exist, unless ``overwrite``: then whatever is at ``path`` (a previous bag folder)
+    is removed just before the new bag is opened, after the arguments are checked. ``scenario_name``,
+    ``seed`` and ``params`` (the Defenders' parameters, so
     that :func:`replay_offline` can rebuild the brains) go into ``custom_data``. Use as a context
     manager: the bag is closed and sealed on exit, also when an exception escapes (a crashed run
     leaves a readable partial bag). Times are integer nanoseconds of the bag clock (sim time here).
     """
 
     def __init__(self, path: str | Path, defenders: Sequence[str], scenario_name: str, seed: int, *,
-                 params: DefenderParams | None = None, compress: bool = True) -> None:
+                 params: DefenderParams | None = None, compress: bool = True, overwrite: bool = False) -> None:
         self.path = Path(path)
         names = list(defenders)
         try:
@@ -224,6 +236,8 @@ class BagRecorder:
         custom = {"format": FORMAT, "scenario": scenario_name, "seed": str(seed), "defenders": ",".join(names)}
         if params is not None:
             custom["defender_params"] = json.dumps(dataclasses.asdict(params))
+        if overwrite:
+            remove_bag(self.path)
         try:
             writer = _Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
             if compress:
@@ -433,9 +447,11 @@ class RunRecorder:
         self.recorder.write(tp.TRUTH_EVENTS.name, self._messages.string(json.dumps(document)), now)
 
 
-def record_run(path: str | Path, scenario: Scenario, seed: int) -> RunResult:
-    """Run ``scenario`` headless with ``seed``, recording it into a new bag at ``path``."""
-    with BagRecorder(path, scenario.defender_names, scenario.name, seed, params=scenario.defender) as bag:
+def record_run(path: str | Path, scenario: Scenario, seed: int, *, overwrite: bool = False) -> RunResult:
+    """Run ``scenario`` headless with ``seed``, recording it into a new bag at ``path`` (``overwrite``:
+    replacing a previous one there, see :class:`BagRecorder`)."""
+    with BagRecorder(path, scenario.defender_names, scenario.name, seed, params=scenario.defender,
+                     overwrite=overwrite) as bag:
         hook = RunRecorder(bag)
         result = run(scenario, seed, on_tick=hook)
         hook.finish()

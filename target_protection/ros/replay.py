@@ -172,9 +172,10 @@ def _params_file(bag: _Bag, out: Path) -> Path | None:
 
 
 def run_replay(bag_path: Path, out: Path, *, tick_timeout_s: float = 2.0, startup_timeout_s: float = 60.0,
-               wall_timeout_s: float | None = None) -> dict[str, Any]:
+               wall_timeout_s: float | None = None, overwrite: bool = False) -> dict[str, Any]:
     """Replay ``bag_path`` into fresh Defender processes, recording into ``out/bag``; returns the
-    launch record (PIDs, ticks played, late ticks, wall time). ``out/bag`` must not exist.
+    launch record (PIDs, ticks played, late ticks, wall time). ``out/bag`` must not exist, unless
+    ``overwrite``: a previous bag there is replaced (after ``bag_path`` is verified).
 
     The whole bag is verified first (structure, CRCs, metadata; :func:`read_inputs`): a damaged bag
     is a BagError before anything is written or started."""
@@ -190,7 +191,8 @@ def run_replay(bag_path: Path, out: Path, *, tick_timeout_s: float = 2.0, startu
     rclpy.init(context=context, domain_id=domain)
     record: dict[str, Any] = {"domain_id": domain, "source": str(bag_path), "mode": "ros-lockstep"}
     try:
-        with BagRecorder(out / "bag", bag.defenders, bag.scenario, bag.seed, params=bag.params) as recorder_bag:
+        with BagRecorder(out / "bag", bag.defenders, bag.scenario, bag.seed, params=bag.params,
+                         overwrite=overwrite) as recorder_bag:
             recorder = RecorderNode(recorder_bag, context=context)
             player = PlayerNode(bag, context)
             executor = SingleThreadedExecutor(context=context)

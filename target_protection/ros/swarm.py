@@ -197,8 +197,9 @@ class Children:
 
 
 def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, seed: int, out: Path, rate: float,
-              wall_timeout_s: float | None = None) -> dict[str, Any]:
-    """Run the scenario as separate processes; returns the launch record (PIDs, stats, outcome, and
+              wall_timeout_s: float | None = None, *, overwrite: bool = False) -> dict[str, Any]:
+    """Run the scenario as separate processes, recorded into ``out/bag`` (which must not exist unless
+    ``overwrite``: a previous bag there is replaced); returns the launch record (PIDs, stats, outcome, and
     ``killed``: {Defender: {pid, sim_time_s: its loss time, killed_at_sim_s: /clock when killed}})."""
     domain = isolated_domain()
     out.mkdir(parents=True, exist_ok=True)
@@ -209,7 +210,7 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
     record: dict[str, Any] = {"domain_id": domain, "rate": rate, "killed": {}}
     try:
         with BagRecorder(out / "bag", scenario.defender_names, scenario.name, seed,
-                         params=scenario.defender) as bag:
+                         params=scenario.defender, overwrite=overwrite) as bag:
             recorder = RecorderNode(bag, context=context)
             # The C++ events executor: the recorder takes every message of the run (5× less CPU than
             # the Python executor, measured), leaving the cores to the Defenders and the emulator.
