@@ -1,14 +1,17 @@
 """``target-protection``: the package's command line (one entry point, a subcommand per job).
 
-Invalid input (an unknown scenario, a bad parameter or option, an unreadable or damaged bag, an
-unusable ``--out``) is reported on stderr as ``target-protection CMD: error: ...`` naming the offending
-key, option or file, with exit status 2 and no traceback, before anything is written.
+Exit status (:data:`EXIT_STATUSES`): 0 success; 2 invalid input (an unknown scenario, a bad parameter
+or option, a missing, unreadable or damaged input, an unusable ``--out``), reported on stderr as
+``target-protection CMD: error: ...`` naming the offending key, option or file, with no traceback,
+before anything is written; 1 a failure while running (``--wall-timeout`` reached, a ROS process that
+died, a write that failed midway), reported as ``target-protection CMD: failed: ...``.
 
-``--out`` rule: ``simulate``, ``swarm``, ``metrics`` and ``replay`` refuse an ``--out`` that already
-holds results (``metrics.json``) unless ``--force`` is given, which overwrites the files this run
-writes (others are left); an existing ``DIR/bag`` is never overwritten. ``campaign`` resumes a used
-``--out`` instead (see its help). Result files are replaced atomically: an interrupted run leaves the
-earlier file whole.
+``--out`` rule: ``simulate``, ``swarm``, ``metrics`` and ``replay`` refuse an ``--out DIR`` that already
+holds this command's results (``DIR/metrics.json``; ``DIR/bag`` for the commands that record one:
+``simulate --record``, ``swarm``, ``replay`` without ``--offline``) unless ``--force`` is given, which
+replaces what this run writes and leaves every other file of DIR alone: result files are replaced
+atomically (an interrupted run leaves the earlier file whole); a previous ``DIR/bag`` folder is removed
+when the new recording starts. ``campaign`` resumes a used ``--out`` instead (see its help).
 """
 
 from __future__ import annotations
@@ -25,7 +28,18 @@ from typing import Any
 from target_protection.core.validation import ParameterError
 from target_protection.io.bag import BagError
 
+EXIT_FAILURE = 1
 EXIT_USAGE = 2
+EXIT_STATUSES = ("exit status: 0 success; 2 invalid input (a bad option, scenario or parameter, a missing, "
+                 "unreadable or damaged input, an unusable --out), reported before anything is written; "
+                 "1 a failure while running (--wall-timeout reached, a ROS process that died, a failed write)")
+
+# Invalid input: exit 2. OSError subclasses here are a path given on the command line that is missing,
+# unreadable or unwritable; any other OSError (TimeoutError, a full disk, ...) is a runtime failure.
+_INPUT_ERRORS = (FileNotFoundError, PermissionError, NotADirectoryError, IsADirectoryError, FileExistsError)
+_RUNTIME_ERRORS = (OSError, RuntimeError)
+_RESULTS = ("metrics.json",)
+_RECORDED = ("metrics.json", "bag")
 
 
 class UsageError(Exception):
@@ -39,16 +53,38 @@ def _write_json(path: Path, document: Any) -> None:
     os.replace(partial, path)
 
 
-def _fresh_out(out: str, force: bool, results: tuple[str, ...] = ("metrics.json",)) -> Path:
-    """``--out`` as a folder that holds none of ``results`` (or ``force``): UsageError otherwise."""
+def _writable(option: str, path: Path) -> None:
+    """UsageError unless ``path`` can be written: an existing writable file or folder, or a path whose
+    nearest existing ancestor is a writable folder."""
+    ancestor = path
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if ancestor.is_dir():
+        writable = os.access(ancestor, os.W_OK | os.X_OK)
+    elif ancestor == path:  # an existing file, to be replaced
+        writable = os.access(path, os.W_OK)
+    else:
+        raise UsageError(f"{option} {path}: {ancestor} is not a folder")
+    if not writable:
+        raise UsageError(f"{option} {path}: {ancestor} is not writable")
+
+
+def _fresh_out(out: str, force: bool, results: tuple[str, ...] = _RESULTS) -> Path:
+    """``--out`` as a writable folder that holds none of ``results`` (or ``force``): UsageError otherwise."""
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
-    held = [name for name in results if (path / name).exists()]
+    _writable("--out", path)
+    held = [name for name in results if (path / name).exists() or (path / name).is_symlink()]
     if held and not force:
         raise UsageError(f"--out {out}: already holds results ({held[0]}); choose a new folder, "
-                         "or pass --force to overwrite them")
+                         "or pass --force to replace them")
     return path
+
+
+def _seed_option(name: str, value: int) -> None:
+    if value < 0:
+        raise UsageError(f"{name} must be >= 0, got {value}")
 
 
 def _finite_option(name: str, value: float | None, low: float = 0.0) -> None:
@@ -65,14 +101,13 @@ def _load(args: argparse.Namespace) -> Any:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from target_protection.sim.runner import run
 
+    _seed_option("--seed", args.seed)
+    out = _fresh_out(args.out, args.force, _RECORDED if args.record else _RESULTS)
     scenario = _load(args)
-    out = _fresh_out(args.out, args.force)
     if args.record:
         from target_protection.io.bag import record_run
 
-        if (out / "bag").exists():
-            raise UsageError(f"{out / 'bag'} exists: choose a new --out")
-        result = record_run(out / "bag", scenario, args.seed)
+        result = record_run(out / "bag", scenario, args.seed, overwrite=args.force)
     else:
         result = run(scenario, args.seed)
     return _report(result.log, out, args.no_figures)
@@ -83,7 +118,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     from target_protection.sim.scenario import parse_overrides
 
     if args.seeds < 1:
-        raise UsageError("--seeds must be >= 1")
+        raise UsageError(f"--seeds must be >= 1, got {args.seeds}")
     if args.first_seed < 0:
         raise UsageError(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.jobs < 0:
@@ -115,12 +150,33 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    _seed_option("--seed", args.seed)
+    if not args.ros:
+        given = [option for option, value in (("--scenario", args.scenario), ("--param", args.param),
+                                              ("--ros-out", args.ros_out)) if value]
+        if given:
+            raise UsageError(f"{given[0]} applies to --ros only: pass --ros RATES, or leave {given[0]} out")
+    if args.out:
+        if Path(args.out).is_dir():
+            raise UsageError(f"--out {args.out}: is a folder (--out names the JSON file)")
+        _writable("--out", Path(args.out))
     if args.ros:
         from target_protection.ros.swarm_bench import run_ros_bench
+        from target_protection.sim.scenario import load_scenario, parse_overrides
 
         rates = [_finite_rate(item) for item in args.ros.split(",")]
-        report = run_ros_bench(rates, scenario_name=args.scenario, overrides=args.param, seed=args.seed,
-                               out=Path(args.ros_out) if args.ros_out else None)
+        ros_out = Path(args.ros_out) if args.ros_out else None
+        if ros_out is not None:
+            if ros_out.exists() and not ros_out.is_dir():
+                raise UsageError(f"--ros-out {args.ros_out}: exists and is not a folder")
+            _writable("--ros-out", ros_out)
+            held = [f"rate-{rate:g}/bag" for rate in rates if (ros_out / f"rate-{rate:g}" / "bag").exists()]
+            if held:
+                raise UsageError(f"--ros-out {args.ros_out}: already holds {held[0]}; choose a new folder")
+        scenario_name = args.scenario or "paper"
+        load_scenario(scenario_name, parse_overrides(args.param))  # invalid input before any run
+        report = run_ros_bench(rates, scenario_name=scenario_name, overrides=args.param, seed=args.seed,
+                               out=ros_out)
     else:
         from target_protection.bench import run_bench
 
@@ -169,15 +225,16 @@ def cmd_metrics(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from target_protection.io.bag import read_log, replay_offline
 
-    out = _fresh_out(args.out, args.force)
     _finite_option("--wall-timeout", args.wall_timeout)
+    out = _fresh_out(args.out, args.force, _RESULTS if args.offline else _RECORDED)
     if args.offline:
         return _report(replay_offline(Path(args.bag)), out, args.no_figures)
+    source, recorded = Path(args.bag).resolve(), (out / "bag").resolve()
+    if source == recorded or recorded in source.parents:
+        raise UsageError(f"--out {args.out}: its bag would be the input bag {args.bag}; choose another --out")
     from target_protection.ros.replay import run_replay
 
-    if (out / "bag").exists():
-        raise UsageError(f"{out / 'bag'} exists: choose a new --out")
-    record = run_replay(Path(args.bag), out, wall_timeout_s=args.wall_timeout)
+    record = run_replay(Path(args.bag), out, wall_timeout_s=args.wall_timeout, overwrite=args.force)
     _write_json(out / "launch.json", record)
     extra = {"ros": {key: record.get(key) for key in ("mode", "pids", "ticks", "late_ticks", "wall_time_s",
                                                        "messages")}}
@@ -189,108 +246,148 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     from target_protection.io.bag import read_log
     from target_protection.ros.swarm import run_swarm
 
-    scenario = _load(args)
+    _seed_option("--seed", args.seed)
     _finite_option("--rate", args.rate)
     _finite_option("--wall-timeout", args.wall_timeout)
-    out = _fresh_out(args.out, args.force)
-    if (out / "bag").exists():
-        raise UsageError(f"{out / 'bag'} exists: choose a new --out")
-    record = run_swarm(args.scenario, args.param, scenario, args.seed, out, args.rate, args.wall_timeout)
+    out = _fresh_out(args.out, args.force, _RECORDED)
+    scenario = _load(args)
+    record = run_swarm(args.scenario, args.param, scenario, args.seed, out, args.rate, args.wall_timeout,
+                       overwrite=args.force)
     _write_json(out / "launch.json", record)
     ros = {key: record.get(key) for key in ("rate", "pids", "tick_stats", "cpu", "wall_time_s", "messages")}
     return _report(read_log(out / "bag"), out, args.no_figures, {"ros": ros})
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from target_protection.sim.scenario import available_scenarios
+
     parser = argparse.ArgumentParser(
         prog="target-protection",
         description="Decentralized UAV swarm protection of a ground target (no GPS, no communication).",
+        epilog=EXIT_STATUSES,
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    scenarios = ", ".join(available_scenarios())
 
-    def force_arg(p: argparse.ArgumentParser, results: str = "DIR/metrics.json and DIR/figures/") -> None:
+    def command(name: str, summary: str, description: str | None = None) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=summary, epilog=EXIT_STATUSES,
+                              description=description or summary[:1].upper() + summary[1:] + ".")
+
+    def out_arg(p: argparse.ArgumentParser, what: str = "output folder (created if missing)") -> None:
+        p.add_argument("--out", metavar="DIR", required=True, help=what)
+
+    def seed_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--seed", type=int, default=0, metavar="N",
+                       help="random seed of the run (an integer >= 0; default: %(default)s)")
+
+    def figures_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (DIR/figures/)")
+
+    def force_arg(p: argparse.ArgumentParser, results: str) -> None:
         p.add_argument("--force", action="store_true",
-                       help=f"overwrite the results already in --out DIR ({results}); without it such a DIR is "
-                            "refused (exit 2). An existing DIR/bag is never overwritten")
+                       help=f"replace the results of an earlier run in --out DIR ({results}); other files in DIR "
+                            "are left alone. Without --force such a DIR is refused (exit 2)")
 
-    def scenario_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--scenario", default="paper", help="scenario name (config/scenarios/NAME.yaml) or a path")
+    def scenario_args(p: argparse.ArgumentParser, ros_only: bool = False) -> None:
+        p.add_argument("--scenario", default=None if ros_only else "paper", metavar="NAME_OR_PATH",
+                       help=f"scenario name ({scenarios}: config/scenarios/NAME.yaml) or a YAML path ("
+                            + ("--ros only; " if ros_only else "") + "default: paper)")
         p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
-                       help="override a scenario parameter by dotted key, e.g. defender.encirclement.k_phi=1.5")
+                       help="override a scenario parameter by dotted key, e.g. defender.encirclement.k_phi=1.5; "
+                            "VALUE is parsed as YAML; repeatable" + (" (--ros only)" if ros_only else ""))
 
-    p = sub.add_parser("simulate", help="one headless run: metrics.json, figures and a summary")
+    p = command("simulate", "one headless run: metrics.json, figures and a summary")
     scenario_args(p)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    seed_arg(p)
+    out_arg(p)
+    figures_arg(p)
     p.add_argument("--record", action="store_true", help="also record the run to DIR/bag (rosbag2, MCAP)")
-    force_arg(p)
+    force_arg(p, "DIR/metrics.json, DIR/figures/ files and, with --record, DIR/bag, which is removed and "
+                 "recorded anew")
     p.set_defaults(handler=cmd_simulate)
 
-    p = sub.add_parser("campaign", help="Monte Carlo over seeds and parameter sweeps, in parallel, resumable",
-                       description="Monte Carlo over seeds, optionally over a grid of parameter values "
-                                   "(--set, and --scenario a,b,c): DIR/runs/ and DIR/summary.json, or one such "
-                                   "folder per grid point plus DIR/sweep.csv and DIR/sweep.png. Rerun into the "
-                                   "same DIR to resume: finished runs are kept (those made by other code of the "
-                                   "package are run again), a DIR of another configuration is refused.")
+    p = command("campaign", "Monte Carlo over seeds and parameter sweeps, in parallel, resumable",
+                "Monte Carlo over seeds, optionally over a grid of parameter values "
+                "(--set, and --scenario a,b,c): DIR/runs/ and DIR/summary.json, or one such "
+                "folder per grid point plus DIR/sweep.csv and DIR/sweep.png. Rerun into the "
+                "same DIR to resume: finished runs are kept (those made by other code of the "
+                "package are run again), a DIR of another configuration is refused.")
     scenario_args(p)
     p.add_argument("--set", action="append", default=[], metavar="KEY=V1,V2,...",
                    help="sweep a scenario parameter over values (a YAML list without brackets); repeat for a grid "
                         "over several keys. --scenario a,b,c sweeps scenarios")
-    p.add_argument("--seeds", type=int, required=True, help="number of seeds")
-    p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core; 1: in this process)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--seeds", type=int, required=True, metavar="N", help="number of seeds (>= 1)")
+    p.add_argument("--first-seed", type=int, default=0, metavar="K",
+                   help="the first seed: the runs use seeds K, K+1, ..., K+N-1 (>= 0; default: %(default)s)")
+    p.add_argument("--jobs", type=int, default=0, metavar="J",
+                   help="worker processes (0: one per core; 1: in this process; default: %(default)s)")
+    out_arg(p, "output folder (created if missing; a used one is resumed)")
     p.add_argument("--force", action="store_true",
                    help="run every seed again, overwriting its files, even in a DIR of another configuration")
     p.set_defaults(handler=cmd_campaign)
 
-    p = sub.add_parser("swarm", help="the emulator and one ROS 2 process per Defender, recorded to DIR/bag")
+    p = command("swarm", "the emulator and one ROS 2 process per Defender, recorded to DIR/bag")
     scenario_args(p)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True)
-    p.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0: lock-step, fastest)")
-    p.add_argument("--wall-timeout", type=float, default=None, help="give up after this many wall seconds")
-    p.add_argument("--no-figures", action="store_true")
-    force_arg(p)
+    seed_arg(p)
+    out_arg(p)
+    p.add_argument("--rate", type=float, default=1.0, metavar="R",
+                   help="sim seconds per wall second (0: lock-step, fastest; default: %(default)s)")
+    p.add_argument("--wall-timeout", type=float, default=None, metavar="S",
+                   help="give up after this many wall seconds (exit 1; default: no limit)")
+    figures_arg(p)
+    force_arg(p, "DIR/metrics.json, DIR/figures/ files, DIR/launch.json, DIR/logs/ and DIR/bag, which is removed "
+                 "and recorded anew")
     p.set_defaults(handler=cmd_swarm)
 
-    p = sub.add_parser("metrics", help="metrics.json and figures from any bag with our topics")
+    p = command("metrics", "metrics.json and figures from any bag with our topics",
+                "DIR/metrics.json and DIR/figures/ from any bag with our topics (ours, or one recorded "
+                "on real drones with a truth source).")
     p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--no-figures", action="store_true")
-    force_arg(p)
+    out_arg(p)
+    figures_arg(p)
+    force_arg(p, "DIR/metrics.json and DIR/figures/ files")
     p.set_defaults(handler=cmd_metrics)
 
-    p = sub.add_parser("replay", help="feed a bag's odometry and sensing into fresh Defenders; metrics",
-                       description="Feed a bag's odometry and sensing (never its estimates) into fresh Defenders. "
-                                   "Default: one defender_node process per Defender, lock-step on /clock from bag "
-                                   "time, outputs recorded to DIR/bag. --offline: straight into the core, no ROS.")
+    p = command("replay", "feed a bag's odometry and sensing into fresh Defenders; metrics",
+                "Feed a bag's odometry and sensing (never its estimates) into fresh Defenders. "
+                "Default: one defender_node process per Defender, lock-step on /clock from bag "
+                "time, outputs recorded to DIR/bag. --offline: straight into the core, no ROS.")
     p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap)")
-    p.add_argument("--out", required=True)
+    out_arg(p)
     p.add_argument("--offline", action="store_true",
                    help="straight into DefenderBrain, no ROS: reproduces a headless run's estimates exactly")
-    p.add_argument("--wall-timeout", type=float, default=None, help="ROS replay: give up after this many wall seconds")
-    p.add_argument("--no-figures", action="store_true")
-    force_arg(p)
+    p.add_argument("--wall-timeout", type=float, default=None, metavar="S",
+                   help="ROS replay: give up after this many wall seconds (exit 1; default: no limit)")
+    figures_arg(p)
+    force_arg(p, "DIR/metrics.json, DIR/figures/ files and, without --offline, DIR/launch.json, DIR/logs/ and "
+                 "DIR/bag, which is removed and recorded anew")
     p.set_defaults(handler=cmd_replay)
 
-    p = sub.add_parser("bench", help="timings of the core and the headless simulator, as JSON",
-                       description="Timings of the core and the headless simulator, as JSON. With --ros RATES: "
-                                   "the swarm (one process per Defender) once per rate instead — on-time ticks, "
-                                   "latency, CPU per process, and the highest rate meeting the on-time target "
-                                   "(--scenario and --param apply to --ros only).")
-    scenario_args(p)
-    p.add_argument("--seed", type=int, default=0)
+    p = command("bench", "timings of the core and the headless simulator, as JSON",
+                "Timings of the core and the headless simulator, as JSON. With --ros RATES: "
+                "the swarm (one process per Defender) once per rate instead — on-time ticks, "
+                "latency, CPU per process, and the highest rate meeting the on-time target "
+                "(--scenario, --param and --ros-out apply to --ros only: an error without it).")
+    scenario_args(p, ros_only=True)
+    seed_arg(p)
     p.add_argument("--ros", metavar="RATES", help="comma-separated swarm rates (sim s per wall s), e.g. 1,2,4")
-    p.add_argument("--ros-out", metavar="DIR", help="keep each --ros run's bag and logs in DIR/rate-R")
-    p.add_argument("--out", help="also write the JSON here")
+    p.add_argument("--ros-out", metavar="DIR",
+                   help="keep each --ros run's bag and logs in DIR/rate-R (default: a temporary folder)")
+    p.add_argument("--out", metavar="FILE", help="also write the JSON to FILE (replaced if it exists)")
     p.set_defaults(handler=cmd_bench)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one subcommand; its exit status (0, or 2 for invalid input: argparse's usage errors too)."""
+    """Run one subcommand and return its exit status:
+
+    * 0: success;
+    * 2: invalid input — argparse's usage errors, :class:`ParameterError`, :class:`UsageError`,
+      :class:`BagError`, and a path given on the command line that is missing, unreadable or
+      unwritable — reported before anything is written, with no traceback;
+    * 1: a failure while running — ``--wall-timeout`` reached (TimeoutError), a ROS process that
+      exited early (RuntimeError), any other OSError — as one line on stderr, no traceback.
+    """
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -298,9 +395,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
     try:
         return int(args.handler(args))
-    except (ParameterError, UsageError, BagError, OSError) as error:  # OSError: a missing or unwritable path
+    except (ParameterError, UsageError, BagError, *_INPUT_ERRORS) as error:
         print(f"target-protection {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
+    except _RUNTIME_ERRORS as error:
+        print(f"target-protection {args.command}: failed: {type(error).__name__}: {error}", file=sys.stderr)
+        return EXIT_FAILURE
 
 
 if __name__ == "__main__":
