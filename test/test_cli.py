@@ -116,6 +116,15 @@ def test_bench_refuses_a_negative_seed_before_running(capsys: pytest.CaptureFixt
     assert status == 2 and "--seed" in err
 
 
+def test_the_emulator_node_refuses_a_negative_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    from target_protection.ros import emulator_node
+
+    for argv, option in ((["--seed", "-1"], "--seed"), (["--rate", "nan"], "--rate")):
+        assert emulator_node.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("emulator_node: error: ") and option in err, err
+
+
 @pytest.mark.parametrize("argv", [["bench", "--out", "{dir}"], ["bench", "--out", "{file}/x.json"],
                                   ["simulate", *BASE, "--out", "{file}/sub"]])
 def test_an_unusable_out_is_refused_before_running(capsys: pytest.CaptureFixture[str], tmp_path: Path,
@@ -315,3 +324,18 @@ def test_bench_refuses_ros_options_without_ros(capsys: pytest.CaptureFixture[str
     status, err = _main(capsys, argv)
     assert status == 2 and argv[1] in err and "--ros" in err, err
     assert not list(tmp_path.iterdir())
+
+
+def test_node_executables_name_themselves_and_document_their_options(capsys: pytest.CaptureFixture[str]) -> None:
+    from target_protection.ros import defender_node, emulator_node
+
+    texts = {}
+    for main, prog in ((defender_node.main, "defender_node"), (emulator_node.main, "emulator_node")):
+        with pytest.raises(SystemExit) as exit_:
+            main(["--help"])
+        assert exit_.value.code == 0
+        texts[prog] = capsys.readouterr().out
+        assert texts[prog].startswith(f"usage: {prog} ")
+    text = " ".join(texts["emulator_node"].split())
+    assert "--seed N random seed" in text and "default: 0)" in text
+    assert "--scenario NAME_OR_PATH scenario name" in text and "paper-noiseless" in text

@@ -157,11 +157,11 @@ class DefenderNode(Node):  # type: ignore[misc]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``defender --name d1 [--ros-args --params-file config/defender.yaml ...]``."""
+    """``defender_node --name d1 [--ros-args --params-file config/defender.yaml ...]``."""
     import argparse
 
     own, ros_args = split_ros_args(argv)
-    parser = argparse.ArgumentParser(prog="defender", description="One Defender's node (its own namespace).")
+    parser = argparse.ArgumentParser(prog="defender_node", description="One Defender's node (its own namespace).")
     parser.add_argument("--name", help="Defender name and namespace, e.g. d1")
     parser.add_argument("--dump-params", action="store_true", help="print the default --params-file and exit")
     options = parser.parse_args(own)
@@ -174,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         node = DefenderNode(options.name, parameter_overrides=[Parameter("use_sim_time", value=True)])
     except (ParameterError, InvalidParameterTypeException, InvalidParameterValueException) as error:
-        print(f"defender {options.name}: invalid parameter: {error}", file=sys.stderr)
+        print(f"defender_node {options.name}: invalid parameter: {error}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
     spin_and_shut_down(node, lambda executor: executor.spin())

@@ -279,27 +279,38 @@ def spin_until_finished(node: EmulatorNode, executor: Any, wall_timeout_s: float
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``emulator_node --scenario paper --seed 0 [--rate 1] [--stats FILE]``."""
+    """``emulator_node --scenario paper --seed 0 [--rate 1] [--stats FILE] [--param KEY=VALUE ...]``.
+
+    Exit status 2 for invalid input (a bad option, scenario or parameter), before ROS is started."""
     import argparse
+    import math
 
     from target_protection.core.validation import ParameterError
-    from target_protection.sim.scenario import load_scenario, parse_overrides
+    from target_protection.sim.scenario import available_scenarios, load_scenario, parse_overrides
 
     own, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(prog="emulator_node", description="The simulated lab on ROS 2.")
-    parser.add_argument("--scenario", default="paper")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0: lock-step)")
-    parser.add_argument("--stats", help="write per-Defender tick statistics (JSON) here at the end")
-    parser.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
+    parser.add_argument("--scenario", default="paper", metavar="NAME_OR_PATH",
+                        help=f"scenario name ({', '.join(available_scenarios())}: config/scenarios/NAME.yaml) "
+                             "or a YAML path (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, metavar="N",
+                        help="random seed of the run (an integer >= 0; default: %(default)s)")
+    parser.add_argument("--rate", type=float, default=1.0, metavar="R",
+                        help="sim seconds per wall second (0: lock-step; default: %(default)s)")
+    parser.add_argument("--stats", metavar="FILE", help="write per-Defender tick statistics (JSON) here at the end")
+    parser.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a scenario parameter by dotted key (VALUE is YAML); repeatable")
     options = parser.parse_args(own)
+    if options.seed < 0:
+        print(f"emulator_node: error: --seed must be >= 0, got {options.seed}", file=sys.stderr)
+        return 2
+    if not (math.isfinite(options.rate) and options.rate >= 0):
+        print(f"emulator_node: error: --rate must be a finite number >= 0, got {options.rate!r}", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(options.scenario, parse_overrides(options.param))
     except (ParameterError, FileNotFoundError) as error:
         print(f"emulator_node: error: {error}", file=sys.stderr)
-        return 2
-    if options.rate < 0:
-        print("emulator_node: error: --rate must be >= 0", file=sys.stderr)
         return 2
     rclpy.init(args=["emulator_node", *ros_args])
     node = EmulatorNode(scenario, options.seed, rate=options.rate)
