@@ -10,6 +10,9 @@ is the command line around them. Every run is a fraction of a second of sim time
 from __future__ import annotations
 
 import errno
+import os
+import shutil
+import subprocess
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -339,3 +342,75 @@ def test_node_executables_name_themselves_and_document_their_options(capsys: pyt
     text = " ".join(texts["emulator_node"].split())
     assert "--seed N random seed" in text and "default: 0)" in text
     assert "--scenario NAME_OR_PATH scenario name" in text and "paper-noiseless" in text
+
+
+# ============================================================================================ scripts/demo
+
+@pytest.fixture
+def demo(tmp_path: Path) -> tuple[Path, Path]:
+    """A copy of scripts/demo in a fake repository whose scripts/setup and .venv/bin/target-protection
+    only log their calls: (repository, log)."""
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    (repo / ".venv" / "bin").mkdir(parents=True)
+    shutil.copy(REPO / "scripts" / "demo", repo / "scripts" / "demo")
+    log = tmp_path / "log"
+    for path, text in ((repo / "scripts" / "setup", 'echo setup >> "$LOG"\n'),
+                       (repo / ".venv" / "bin" / "target-protection", 'echo "$@" >> "$LOG"\n')):
+        path.write_text("#!/usr/bin/env bash\n" + text)
+        path.chmod(0o755)
+    return repo, log
+
+
+def _demo(demo: tuple[Path, Path], *args: str, cwd: Path | None = None) -> tuple[subprocess.CompletedProcess[str],
+                                                                                list[str]]:
+    repo, log = demo
+    result = subprocess.run([str(repo / "scripts" / "demo"), *args], cwd=cwd or repo, capture_output=True,
+                            text=True, env={**os.environ, "LOG": str(log)}, timeout=30)
+    return result, log.read_text().splitlines() if log.exists() else []
+
+
+@pytest.mark.parametrize("args", [["--bogus"], ["out/x", "--headles"], ["a", "b"], ["--headless", "a", "b"], [""],
+                                  ["."], ["/"], [".."]])
+def test_demo_refuses_bad_arguments_with_its_usage(demo: tuple[Path, Path], args: list[str]) -> None:
+    repo, _ = demo
+    before = sorted(str(p) for p in repo.rglob("*"))
+    result, calls = _demo(demo, *args)
+    assert result.returncode == 2, result
+    assert "usage: scripts/demo [--headless] [OUT]" in result.stderr
+    assert calls == []  # refused before setup, nothing run
+    assert sorted(str(p) for p in repo.rglob("*")) == before
+
+
+@pytest.mark.parametrize(("args", "command"), [([], "swarm"), (["--headless"], "simulate"),
+                                               (["--headless", "mine"], "simulate"),
+                                               (["mine", "--headless"], "simulate"), (["mine"], "swarm")])
+def test_demo_runs_setup_then_the_chosen_command(demo: tuple[Path, Path], args: list[str], command: str) -> None:
+    repo, _ = demo
+    result, calls = _demo(demo, *args)
+    assert result.returncode == 0, result
+    out = repo / ("mine" if "mine" in args else "out/demo")
+    assert calls[0] == "setup"
+    assert calls[1].split()[0] == command and calls[1].endswith(f"--out {out}")
+
+
+def test_demo_says_it_replaces_out(demo: tuple[Path, Path], tmp_path: Path) -> None:
+    earlier = tmp_path / "earlier"
+    (earlier / "figures").mkdir(parents=True)
+    (earlier / "metrics.json").write_text("{}")
+    result, calls = _demo(demo, "--headless", "earlier", cwd=tmp_path)  # relative to the current folder
+    assert result.returncode == 0, result
+    assert f"replacing {earlier}" in result.stdout
+    assert not earlier.exists()  # the stand-in target-protection writes nothing
+    assert calls[1].endswith(f"--out {earlier}")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "thesis.tex").write_text("keep")
+    result, _ = _demo(demo, str(other))
+    assert result.returncode == 2 and (other / "thesis.tex").read_text() == "keep"
+
+
+def test_demo_header_states_usage_and_replacement() -> None:
+    header = (REPO / "scripts" / "demo").read_text().split("set -euo", 1)[0]
+    assert "scripts/demo [--headless] [OUT]" in header and "REPLACED" in header
+    assert "scripts/setup" in header
