@@ -21,7 +21,7 @@ setup(
     # mcap: the MCAP reference reader verifies our bags (truncation, CRCs) in io/bag.py.
     install_requires=["numpy>=1.24", "scipy>=1.10", "matplotlib>=3.7", "PyYAML>=6", "rosbags>=0.10", "mcap>=1.2",
                       "tqdm>=4.60"],
-    python_requires=">=3.10",
+    python_requires=">=3.11",
     zip_safe=True,
     maintainer="target_protection developers",
     maintainer_email="target-protection@example.org",
