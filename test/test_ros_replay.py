@@ -59,6 +59,8 @@ def test_ros_replay_agrees_with_the_headless_estimates(tmp_path: Path) -> None:
     assert main(["replay", str(source), "--out", str(out), "--no-figures", "--wall-timeout", "240"]) == 0
     record = json.loads((out / "launch.json").read_text())
     assert record["ticks"] == 1001  # every bag time of a 10 s run at 100 Hz, t = 0 included
+    # Lock-step is exact only if every Defender answered every tick (a late one misses odometry).
+    assert record["late_ticks"] == 0
     for pid in record["pids"].values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
