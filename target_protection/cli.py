@@ -335,8 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wall-timeout", type=float, default=None, metavar="S",
                    help="give up after this many wall seconds (exit 1; default: no limit)")
     figures_arg(p)
-    force_arg(p, "DIR/metrics.json, DIR/figures/ files, DIR/launch.json, DIR/logs/ and DIR/bag, which is removed "
-                 "and recorded anew")
+    force_arg(p, "DIR/metrics.json, DIR/figures/ files, DIR/launch.json, DIR/tick_stats.json, "
+                 "DIR/defender_params.yaml, DIR/logs/ and DIR/bag, which is removed and recorded anew")
     p.set_defaults(handler=cmd_swarm)
 
     p = command("metrics", "metrics.json and figures from any bag with our topics",
