@@ -1,6 +1,6 @@
 # "paper" with 30 % of the relative measurements lost (each point of each scan dropped independently).
 #
-# What it costs (issue 4; 3 Defenders, Target 1 filter process_std (0.015, 0.015, 0.1, 0.6, 0.07, 1e-4)):
+# What it costs (3 Defenders, Target 1 filter process_std (0.015, 0.015, 0.1, 0.6, 0.07, 1e-4)):
 # the Phase 1 Target 1 RMSE is 1.29× the clean one on tuning seeds 1000–1019 (0.0273 m against 0.0212 m)
 # and the PCRB of the filter's own model along the true trajectories, with each Defender's realized
 # schedule (only the scans whose Target 1 point survived), rises 1.25× (0.0262 m against 0.0209 m; 1.22×

@@ -1,4 +1,4 @@
-# Defender loss (issue 4): 5 Defenders, d2 and d4 disappear at 40 s in Phase 1; the other three must
+# Defender loss: 5 Defenders, d2 and d4 disappear at 40 s in Phase 1; the other three must
 # re-space to 120° within 15 s (metric respacing_time_s) and keep containment. The attack starts at
 # 55 s, after that window: Target 2 starts 6 m out at <= 0.3 m/s, so it reaches the 3.5 m yellow zone
 # (first detection, which ends the respacing window) no earlier than ~63 s.

@@ -1,4 +1,4 @@
-# Spoofing in Phase 1 (issue 4), aimed at every Defender: a fake Target 2 1.5 m from Target 1 (inside
+# Spoofing in Phase 1, aimed at every Defender: a fake Target 2 1.5 m from Target 1 (inside
 # the yellow zone) for one scan at 10 s and for bursts of 2 scans (< the 3-scan detection persistence)
 # at 15 s and 20 s, which must never move the swarm out of Phase 1; then 24-30 s a fake Target 1
 # stream teleporting 1-2 m at every other scan, which the χ² gate must reject (rejected_inputs*.gated).

@@ -21,7 +21,7 @@ PAPER: dict[str, str] = {
     "event_times_s.neutralization_start": "43.6",
 }
 
-# Project targets over evaluation seeds 0-49 (SPEC §9, issue 2): key -> (comparison, bound).
+# Project targets over evaluation seeds 0-49 (SPEC §9): key -> (comparison, bound).
 TARGETS: dict[str, tuple[str, float]] = {
     "phase1.target_rmse_m": ("<=", 0.026),
     "phase2.target_rmse_m": ("<=", 0.030),
