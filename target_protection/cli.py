@@ -283,6 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     def figures_arg(p: argparse.ArgumentParser) -> None:
         p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (DIR/figures/)")
 
+    def wall_timeout_arg(p: argparse.ArgumentParser, what: str = "") -> None:
+        p.add_argument("--wall-timeout", type=float, default=None, metavar="S",
+                       help=f"{what}give up after this many wall seconds (exit 1; default: no limit)")
+
     def force_arg(p: argparse.ArgumentParser, results: str) -> None:
         p.add_argument("--force", action="store_true",
                        help=f"replace the results of an earlier run in --out DIR ({results}); other files in DIR "
@@ -332,8 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     out_arg(p)
     p.add_argument("--rate", type=float, default=1.0, metavar="R",
                    help="sim seconds per wall second (0: lock-step, fastest; default: %(default)s)")
-    p.add_argument("--wall-timeout", type=float, default=None, metavar="S",
-                   help="give up after this many wall seconds (exit 1; default: no limit)")
+    wall_timeout_arg(p)
     figures_arg(p)
     force_arg(p, "DIR/metrics.json, DIR/figures/ files, DIR/launch.json, DIR/tick_stats.json, "
                  "DIR/defender_params.yaml, DIR/logs/ and DIR/bag, which is removed and recorded anew")
@@ -356,8 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     out_arg(p)
     p.add_argument("--offline", action="store_true",
                    help="straight into DefenderBrain, no ROS: reproduces a headless run's estimates exactly")
-    p.add_argument("--wall-timeout", type=float, default=None, metavar="S",
-                   help="ROS replay: give up after this many wall seconds (exit 1; default: no limit)")
+    wall_timeout_arg(p, "ROS replay: ")
     figures_arg(p)
     force_arg(p, "DIR/metrics.json, DIR/figures/ files and, without --offline, DIR/launch.json, DIR/logs/ and "
                  "DIR/bag, which is removed and recorded anew")

@@ -12,6 +12,7 @@ from typing import get_type_hints
 
 import numpy as np
 import pytest
+from stepping import commands, step_brains
 
 import target_protection.core as core
 from target_protection.core.brain import DefenderBrain
@@ -92,19 +93,13 @@ def _shadowed_ticks(world: World, brains: dict[str, DefenderBrain], name: str, s
     alongside (its commands go nowhere). Yields (t, the shadow's command, ``name``'s command) before each step;
     a change the caller makes to the shadow then acts from the next tick."""
     for _ in range(ticks):
-        commands = {}
-        for other, brain in brains.items():
-            brain.on_odometry(world.odometry(other))
-            for scan in world.scans(other):
-                brain.on_scan(scan)
-            command = brain.step(world.t)
-            if command is not None:
-                commands[other] = command
-        shadow.on_odometry(world.odometry(name))
-        for scan in world.scans(name):
+        ticked = step_brains(world, brains)
+        odometry, scans, command = ticked[name]
+        shadow.on_odometry(odometry)
+        for scan in scans:
             shadow.on_scan(scan)
-        yield world.t, shadow.step(world.t), commands.get(name)
-        world.step(commands)
+        yield world.t, shadow.step(world.t), command
+        world.step(commands(ticked))
 
 
 def test_a_runtime_change_acts_as_if_the_brain_had_started_with_it() -> None:
@@ -221,32 +216,23 @@ def test_a_defender_stepped_at_half_the_rate_commands_the_same_waypoints() -> No
     full = half = None
     gaps: list[float] = []
     for k in range(1100):
-        commands = {}
-        for other, brain in brains.items():
-            odometry, scans = world.odometry(other), world.scans(other)
-            brain.on_odometry(odometry)
+        ticked = step_brains(world, brains)
+        odometry, scans, _ = ticked[name]
+        if k == 1000:  # 10 s in: Phase 1, ring formed
+            full, half = copy.deepcopy(brains[name]), copy.deepcopy(brains[name])
+        elif full is not None and half is not None:
+            full.on_odometry(odometry)
             for scan in scans:
-                brain.on_scan(scan)
-            command = brain.step(world.t)
-            if command is not None:
-                commands[other] = command
-            if other != name:
-                continue
-            if k == 1000:  # 10 s in: Phase 1, ring formed
-                full, half = copy.deepcopy(brain), copy.deepcopy(brain)
-            elif full is not None and half is not None:
-                full.on_odometry(odometry)
+                full.on_scan(scan)
+            mine = full.step(world.t)
+            if k % 2 == 0:
+                half.on_odometry(odometry)
                 for scan in scans:
-                    full.on_scan(scan)
-                mine = full.step(world.t)
-                if k % 2 == 0:
-                    half.on_odometry(odometry)
-                    for scan in scans:
-                        half.on_scan(scan)
-                    other_command = half.step(world.t)
-                    assert mine is not None and other_command is not None
-                    gaps.append(float(np.hypot(*(mine.position - other_command.position)[:2])))
-        world.step(commands)
+                    half.on_scan(scan)
+                other_command = half.step(world.t)
+                assert mine is not None and other_command is not None
+                gaps.append(float(np.hypot(*(mine.position - other_command.position)[:2])))
+        world.step(commands(ticked))
     assert half is not None and half.phase is Phase.PHASE1
     assert max(gaps) < 0.01, max(gaps)
 
@@ -269,23 +255,10 @@ def test_a_scan_without_the_centre_point_still_measures_the_gaps_about_the_estim
     world = World(scenario, seed=1)
     brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
     name = world.defender_names[0]
-    scan = None
-    while scan is None or world.t < 10.0:  # Phase 1, ring formed; stop at a tick with a scan
-        commands = {}
-        for other, brain in brains.items():
-            brain.on_odometry(world.odometry(other))
-            scans = world.scans(other)
-            if other == name and world.t >= 10.0 and scans:
-                scan = scans[0]
-                break
-            for delivered in scans:
-                brain.on_scan(delivered)
-            command = brain.step(world.t)
-            if command is not None:
-                commands[other] = command
-        if scan is None:
-            world.step(commands)
-    brain = brains[name]
+    while world.t < 10.0 or not world.scans(name):  # Phase 1, ring formed; stop at a tick with a scan
+        world.step(commands(step_brains(world, brains)))
+    brain, scan = brains[name], world.scans(name)[0]
+    brain.on_odometry(world.odometry(name))
     assert brain.phase is Phase.PHASE1 and brain.gap_filter.initialized and len(scan.friendlies) == 2
     blind = copy.deepcopy(brain)
     before = brain.gap_filter.state()

@@ -26,6 +26,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from stepping import commands, step_brains
 
 from target_protection import cli
 from target_protection.core import brain as brain_module
@@ -62,19 +63,10 @@ def _nominal() -> list[Tick]:
     brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
     ticks = []
     for _ in range(NOMINAL_TICKS):
-        commands = {}
-        for name, brain in brains.items():
-            odometry = world.odometry(name)
-            scans = tuple(world.scans(name))
-            brain.on_odometry(odometry)
-            for scan in scans:
-                brain.on_scan(scan)
-            command = brain.step(world.t)
-            if command is not None:
-                commands[name] = command
-            if name == "d1":
-                ticks.append(Tick(world.t, odometry, scans))
-        world.step(commands)
+        ticked = step_brains(world, brains)
+        odometry, scans, _ = ticked["d1"]
+        ticks.append(Tick(world.t, odometry, scans))
+        world.step(commands(ticked))
     assert sum(len(tick.scans) for tick in ticks) >= 45
     assert any(scan.intruder is not None for tick in ticks for scan in tick.scans)
     return ticks
