@@ -125,7 +125,6 @@ class DefenderBrain:
         self._collapse_rate = 0.0  # m/s: the neutralization collapse's current rate
         self._last_command: Command | None = None
         self._last_step: float | None = None  # s: time of the last tick that computed a command
-        self._period = params.dt  # s: the interval the current tick integrates over (control_period)
         self.last_ground_update: UpdateResult | None = None
         self._pending_jump: float | None = None  # stamp of an odometry sample refused as a time jump
         self._scan_stamps: deque[float] = deque()  # capture stamps of the scans processed, in arrival order
@@ -256,7 +255,7 @@ class DefenderBrain:
         if previous is not None and not t > previous:
             self.counters.add("step_not_after_last")  # a repeated tick must not integrate twice
             return self._last_command
-        dt = self._period = control_period(previous, t, self.params.dt)
+        dt = control_period(previous, t, self.params.dt)
         self._last_step = t
         self.ground.predict(t)
         self.intruder.predict(t)
@@ -266,7 +265,7 @@ class DefenderBrain:
             own_rate = own_angular_rate(own, centre, self._commanded_rate, self.params.phase_filter.min_radius)
             self.gap_filter.predict(dt, own_rate, self._nominal_rate, self._neighbour_law_gain)
         self._advance_mission(t, False, None, own.position, ground, intruder)
-        command = self._command(t, own, ground, intruder)
+        command = self._command(t, dt, own, ground, intruder)
         if command is None:
             # Nothing to steer by (no estimate yet, or a target lost): keep the last set-point, or
             # hold where the Defender is (on the ground before takeoff).
@@ -437,13 +436,13 @@ class DefenderBrain:
             return None
         return float(ground.position[2]) + self.params.encirclement.height_over_ground
 
-    def _command(self, t: float, own: Odometry, ground: TargetMean | None,
+    def _command(self, t: float, dt: float, own: Odometry, ground: TargetMean | None,
                  intruder: TargetMean | None) -> Command | None:
         """The phase's set-point (:meth:`_position_command`) with the yaw set-point of :meth:`_yaw_setpoint`;
         with a yaw but no position set-point (turning to find Target 1), the position is held as
         :meth:`step` holds it."""
         yaw = self._yaw_setpoint(t, own, ground, intruder) if self.params.yaw.enabled else None
-        command = self._position_command(t, own, ground, intruder, yaw)
+        command = self._position_command(t, dt, own, ground, intruder, yaw)
         if command is None and yaw is not None:
             last = self._last_command
             return Command(t, last.position if last is not None else own.position.copy(), np.zeros(3), yaw)
@@ -526,19 +525,19 @@ class DefenderBrain:
             offset = leader + reach if d_ahead <= d_behind else follower - reach
         return min(max(offset, -usable), usable)
 
-    def _low_passed_speed(self, speed: float) -> float:
+    def _low_passed_speed(self, speed: float, dt: float) -> float:
         """The encircled target's speed (m/s) low-passed for ω_d (encirclement.nominal_speed_time_constant),
-        over the tick's period per call; restarted at ``speed`` when the encircled centre changes."""
+        over the tick's period dt (s); restarted at ``speed`` when the encircled centre changes."""
         time_constant = self.params.encirclement.nominal_speed_time_constant
         if self._nominal_speed is not None:
-            speed = low_passed(self._nominal_speed, speed, self._period, time_constant)
+            speed = low_passed(self._nominal_speed, speed, dt, time_constant)
         self._nominal_speed = speed
         return speed
 
-    def _position_command(self, t: float, own: Odometry, ground: TargetMean | None, intruder: TargetMean | None,
-                          yaw: float | None) -> Command | None:
-        """The current phase's waypoint and feed-forward (module doc), carrying ``yaw``; None without a
-        target to steer by."""
+    def _position_command(self, t: float, dt: float, own: Odometry, ground: TargetMean | None,
+                          intruder: TargetMean | None, yaw: float | None) -> Command | None:
+        """The current phase's waypoint and feed-forward (module doc) for a tick integrating over ``dt`` s,
+        carrying ``yaw``; None without a target to steer by."""
         phase = self.mission.phase
         self._radius = math.nan
         if phase is Phase.TAKEOFF:
@@ -562,8 +561,8 @@ class DefenderBrain:
             rim_x, rim_y = self.flocking.rim_goal(own.position[:2], goal.position[:2], enc.r_min)
             goal_point = np.array([rim_x, rim_y, goal.position[2] + height])
             goal_velocity = np.array([*goal.velocity_xy, 0.0])
-            flock = self.flocking.command(self._period, own.velocity, goal_point - own.position, goal_velocity)
-            return Command(t, own.position + flock.velocity * self._period, flock.velocity, yaw)
+            flock = self.flocking.command(dt, own.velocity, goal_point - own.position, goal_velocity)
+            return Command(t, own.position + flock.velocity * dt, flock.velocity, yaw)
         around_ground = _ENCIRCLED.get(phase) == "ground"
         centre = ground if around_ground else intruder
         if centre is None:
@@ -582,7 +581,7 @@ class DefenderBrain:
             self._collapse_rate = collapse_rate(self._collapse_radius, breach_time, neutralization,
                                                 self._collapse_rate)
             self._collapse_radius = max(neutralization.r_stop,
-                                        self._collapse_radius - self._collapse_rate * self._period)
+                                        self._collapse_radius - self._collapse_rate * dt)
             radius = self._collapse_radius
         gaps = self.gap_filter.gaps if self.gap_filter.initialized and self.gap_filter.n_neighbours > 0 else None
         velocity_xy = centre.velocity_xy
@@ -593,7 +592,7 @@ class DefenderBrain:
             velocity_xy,
             gaps,
             enc,
-            self._period,
+            dt,
             height,
             radius=radius,
             n_defenders=self.gap_filter.n_neighbours + 1 if gaps is not None else None,
@@ -601,14 +600,14 @@ class DefenderBrain:
             reference_phase=self._reference_phase,
             push=self.flocking.separation(enc.separation),  # scale (swarm-N): safety margin to neighbours
             radius_floor=self.flocking.join_floor(own.position[:2], centre.position[:2], enc.join_clearance),
-            nominal_speed=self._low_passed_speed(math.hypot(vx, vy)),
+            nominal_speed=self._low_passed_speed(math.hypot(vx, vy), dt),
         )
         self._commanded_rate, self._nominal_rate, self._radius = result.omega, result.nominal_omega, result.radius
         self._reference_phase = result.reference_phase
         position, velocity = result.position, result.velocity
         if enc.acceleration_lead > 0.0:
             (lead_x, lead_y), self._smoothed_velocity = acceleration_lead(
-                (vx, vy), self._smoothed_velocity or (vx, vy), self._period,
+                (vx, vy), self._smoothed_velocity or (vx, vy), dt,
                 enc.acceleration_time_constant, enc.acceleration_lead)
             position = position + np.array((lead_x, lead_y, 0.0))
         else:  # switched off at run time: a later switch-on must not differentiate against a stale velocity
