@@ -47,7 +47,8 @@
     phase_filter: {initial_std: 0.5, process_std: 0.15, rate_std: 0.15, rate_time_constant: 0.5,
       offset_drift_std: 0.03, measurement_std: 0.02, raw_centre_weight: 0.6, raw_centre_weight_intruder: 0.0,
       centre_outlier_nis: 30.0, estimate_std: 0.03, min_radius: 0.05, gap_guard: 0.05,
-      radial_band: 0.0, missing_scans: 8, neighbour_law_limit: 0.5}
+      radial_band: 0.0, missing_scans: 8, gate_probability: 0.999, reinit_after_rejections: 2,
+      neighbour_law_limit: 0.5}
     encirclement: {r_min: 0.5, k_phi: 2.1, kappa: 0.0, k_r: 15.0, k_omega: 1.1, nominal_speed_time_constant: 1.0,
       omega_min: 0.0, omega_max: 3.0, phase_servo_limit: 0.2, approach_limit: 0.0,
       separation: 0.0, join_clearance: 0.0, closing_time: 0.0, closing_floor: 0.3,

@@ -922,3 +922,31 @@ def test_neighbour_phase_law_helps_in_closed_loop() -> None:
     without = [closed_loop(PhaseFilterParams(), feed_commands=False, seed=s)[0] for s in range(4)]
     print(f"closed loop d_ahead RMSE: neighbours' law {np.mean(with_law):.2f} deg, without {np.mean(without):.2f} deg")
     assert np.mean(with_law) < 0.98 * np.mean(without)  # 2.72° against 2.82°
+
+
+@pytest.mark.parametrize(("reinit_after", "gate", "first", "second"),
+                         [(2, 0.999, "gated", "reinit_gated"), (1, 0.999, "reinit_gated", None),
+                          (2, 1.0, None, None)])
+def test_the_gate_and_the_reinitialization_are_parameters(reinit_after: int, gate: float, first: str | None,
+                                                          second: str | None) -> None:
+    """A gap measurement 1 rad off a settled estimate is gated, and re-initializes the filter at the
+    ``reinit_after_rejections``-th in a row (the filter is then at it: the next one is taken); with
+    ``gate_probability`` 1 it is never gated."""
+    f = PhaseGapFilter(PhaseFilterParams(gate_probability=gate, reinit_after_rejections=reinit_after))
+    for _ in range(5):
+        f.update(GapMeasurement((2.0, 2.2), (0.001, -0.0004, 0.001), 2))
+    for expected in (first, second):
+        before = dict(f.counters.counts)
+        f.update(GapMeasurement((3.0, 1.2), (0.001, -0.0004, 0.001), 2))
+        added = {key for key, count in f.counters.counts.items() if count != before.get(key, 0)}
+        assert added == ({expected} if expected else set())
+
+
+def test_bad_gate_parameters_are_refused_with_their_key() -> None:
+    from target_protection.core.validation import ParameterError
+    from target_protection.sim.scenario import load_scenario
+
+    for key, value in (("gate_probability", 0.2), ("reinit_after_rejections", 0)):
+        with pytest.raises(ParameterError) as info:
+            load_scenario("paper", {f"defender.phase_filter.{key}": value})
+        assert info.value.key.endswith(f"phase_filter.{key}")

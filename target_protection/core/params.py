@@ -163,6 +163,8 @@ class PhaseFilterParams:
     # Consecutive scans a neighbour must stay unseen (or none be seen) before the filter re-initializes
     # (or resets): a dropped or out-of-view friendly is not a lost one.
     missing_scans: int = 8
+    gate_probability: float = 0.999  # χ² quantile of the gap filter's NIS gate (1.0 disables gating)
+    reinit_after_rejections: int = 2  # consecutive gated measurements that re-initialize the gap filter
     # rad/s: with two neighbours (n = 3) the prediction adds their own phase-law corrections, each clipped to
     # this (a neighbour still arriving, or saturated, does not run the law as predicted); 0 = off (phase_gaps)
     neighbour_law_limit: float = 0.5
@@ -182,6 +184,8 @@ class PhaseFilterParams:
         require_range("gap_guard", self.gap_guard, 1e-6, 0.5)
         require_non_negative("radial_band", self.radial_band)
         require_int_at_least("missing_scans", self.missing_scans, 1)
+        require_range("gate_probability", self.gate_probability, 0.5, 1.0)
+        require_int_at_least("reinit_after_rejections", self.reinit_after_rejections, 1)
         require_non_negative("neighbour_law_limit", self.neighbour_law_limit)
 
 

@@ -169,7 +169,6 @@ from scipy.stats import chi2
 from target_protection.core.liekf import TargetMean
 from target_protection.core.params import PhaseFilterParams
 from target_protection.core.types import Counters, Odometry, TargetEstimate, Vector
-from target_protection.core.validation import require_int_at_least, require_range
 
 TWO_PI = 2.0 * math.pi
 # Friendlies up to this many are associated with a float loop; beyond, numpy's per-call overhead
@@ -348,17 +347,14 @@ class PhaseGapFilter:
     Call :meth:`predict` once per control tick and :meth:`update` with each scan's
     :func:`measure_gaps` result. Before the first measurement (and after :meth:`reset`)
     ``initialized`` is False and :attr:`gaps` is (π, π), for which the phase law is neutral.
-    Rejected measurements and re-initializations are counted in ``counters`` by reason.
-
-    gate_probability: χ² quantile of the NIS gate (1.0 disables gating).
-    reinit_after_rejections: consecutive gated measurements that re-initialize the filter.
+    Rejected measurements and re-initializations are counted in ``counters`` by reason; the gate and the
+    re-initialization after gated measurements are ``params.gate_probability`` and
+    ``params.reinit_after_rejections``.
     """
 
-    def __init__(self, params: PhaseFilterParams, *, gate_probability: float = 0.999,
-                 reinit_after_rejections: int = 2) -> None:
+    def __init__(self, params: PhaseFilterParams) -> None:
         params.validate()
-        require_range("gate_probability", gate_probability, 0.5, 1.0)
-        require_int_at_least("reinit_after_rejections", reinit_after_rejections, 1)
+        gate_probability = params.gate_probability
         self._q = params.process_std**2
         self._p0 = params.initial_std**2
         self._rate_var = params.rate_std**2
@@ -367,7 +363,7 @@ class PhaseGapFilter:
         self._guard = params.gap_guard
         self._gate_1 = math.inf if gate_probability >= 1.0 else float(chi2.ppf(gate_probability, 1))
         self._gate_2 = math.inf if gate_probability >= 1.0 else float(chi2.ppf(gate_probability, 2))
-        self._reinit_after = reinit_after_rejections
+        self._reinit_after = params.reinit_after_rejections
         self._missing_scans = params.missing_scans
         self._law_limit = params.neighbour_law_limit
         # Mean transition of the last predict step (dt, e^{−dt/τ}, τ(1 − e^{−dt/τ})), reused while dt repeats.
