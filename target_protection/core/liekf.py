@@ -93,7 +93,7 @@ from scipy.stats import chi2
 
 from target_protection.core.params import TargetFilterParams
 from target_protection.core.se2 import between_se2, exp_se2, log_se2, wrap_angle
-from target_protection.core.types import Counters, TargetEstimate, Vector
+from target_protection.core.types import Counters, TargetEstimate, Vector, planar_velocity
 
 _MEAS = [0, 1, 5]  # H: rows x, y, z_g of I₆
 _EYE6 = np.eye(6)
@@ -120,11 +120,8 @@ class TargetMean(NamedTuple):
 
     @property
     def velocity_xy(self) -> Vector:
-        """Horizontal velocity in ``odom`` (m/s); zero when judged stopped."""
-        if self.stopped:
-            return np.zeros(2)
-        speed = self.speed
-        return np.array((speed * math.cos(self.heading), speed * math.sin(self.heading)))
+        """Horizontal velocity in ``odom`` (m/s); zero when judged stopped (:func:`planar_velocity`)."""
+        return planar_velocity(self.speed, self.heading, self.stopped)
 
 
 class UpdateResult(NamedTuple):

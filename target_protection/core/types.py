@@ -10,6 +10,7 @@ started); ``body`` is its ``base_link`` (x forward, y left, z up, REP-103). Unit
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -89,11 +90,16 @@ class TargetEstimate:
 
     @property
     def velocity_xy(self) -> Vector:
-        """Horizontal velocity in ``odom`` (m/s); zero when judged stopped."""
-        if self.stopped:
-            return np.zeros(2)
-        velocity: Vector = self.speed * np.array([np.cos(self.heading), np.sin(self.heading)])
-        return velocity
+        """Horizontal velocity in ``odom`` (m/s); zero when judged stopped (:func:`planar_velocity`)."""
+        return planar_velocity(self.speed, self.heading, self.stopped)
+
+
+def planar_velocity(speed: float, heading: float, stopped: bool) -> Vector:
+    """(2,) horizontal velocity (m/s) of a target moving forward at ``speed`` m/s along ``heading`` rad, in the
+    frame the heading is measured in; zeros when ``stopped``."""
+    if stopped:
+        return np.zeros(2)
+    return np.array((speed * math.cos(heading), speed * math.sin(heading)))
 
 
 @dataclass(frozen=True, slots=True)
