@@ -69,12 +69,18 @@ def _writable(option: str, path: Path) -> None:
         raise UsageError(f"{option} {path}: {ancestor} is not writable")
 
 
-def _fresh_out(out: str, force: bool, results: tuple[str, ...] = _RESULTS) -> Path:
-    """``--out`` as a writable folder that holds none of ``results`` (or ``force``): UsageError otherwise."""
+def _out_folder(option: str, out: str) -> Path:
+    """``option``'s value as a folder that exists or can be created, and written: UsageError otherwise."""
     path = Path(out)
     if path.exists() and not path.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a folder")
-    _writable("--out", path)
+        raise UsageError(f"{option} {out}: exists and is not a folder")
+    _writable(option, path)
+    return path
+
+
+def _fresh_out(out: str, force: bool, results: tuple[str, ...] = _RESULTS) -> Path:
+    """``--out`` as a writable folder that holds none of ``results`` (or ``force``): UsageError otherwise."""
+    path = _out_folder("--out", out)
     held = [name for name in results if (path / name).exists() or (path / name).is_symlink()]
     if held and not force:
         raise UsageError(f"--out {out}: already holds results ({held[0]}); choose a new folder, "
@@ -165,11 +171,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from target_protection.sim.scenario import load_scenario, parse_overrides
 
         rates = [_finite_rate(item) for item in args.ros.split(",")]
-        ros_out = Path(args.ros_out) if args.ros_out else None
+        ros_out = _out_folder("--ros-out", args.ros_out) if args.ros_out else None
         if ros_out is not None:
-            if ros_out.exists() and not ros_out.is_dir():
-                raise UsageError(f"--ros-out {args.ros_out}: exists and is not a folder")
-            _writable("--ros-out", ros_out)
             held = [f"rate-{rate:g}/bag" for rate in rates if (ros_out / f"rate-{rate:g}" / "bag").exists()]
             if held:
                 raise UsageError(f"--ros-out {args.ros_out}: already holds {held[0]}; choose a new folder")
