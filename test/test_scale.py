@@ -469,25 +469,25 @@ def test_a_swarm_spreads_stably_without_collisions(n: int, seconds: float) -> No
     assert np.isfinite(error[-1])
 
 
-# Session 4's swarm.yaml: no spacing margin, the faster approach and the shorter push; and its ω_d, on the raw
-# target speed (session 7 low-passes it, which alone lifts seed 1000's n = 30 pair from 0.495 to 0.509 m).
-SESSION4_SPACING: dict[str, object] = {"scaling.spacing_margin_m": 0.0, "defender.encirclement.approach_limit": 0.2,
-                                       "defender.encirclement.separation": 0.7,
-                                       "defender.encirclement.nominal_speed_time_constant": 0.0}
+# An earlier swarm.yaml: no spacing margin, the faster approach and the shorter push; and its ω_d, on the raw
+# target speed (the brain now low-passes it, which alone lifts seed 1000's n = 30 pair from 0.495 to 0.509 m).
+UNSPACED: dict[str, object] = {"scaling.spacing_margin_m": 0.0, "defender.encirclement.approach_limit": 0.2,
+                               "defender.encirclement.separation": 0.7,
+                               "defender.encirclement.nominal_speed_time_constant": 0.0}
 
 
 @pytest.mark.parametrize(("n", "seed", "seconds"), [(10, 1005, 8.0), (30, 1000, 8.0)])
 def test_phase1_neighbours_stay_d_min_apart_through_the_first_formation(n: int, seed: int, seconds: float) -> None:
     """SPEC §5.1's d_min = 0.5 m between true positions (3D) whenever the whole swarm is in PHASE1: from the
-    take-off spreading through the first formation onto the ring. Session 4's settings put these runs' pairs
+    take-off spreading through the first formation onto the ring. The earlier, unspaced settings put these runs' pairs
     0.44 / 0.45 m apart then, 0.473 / 0.495 m on today's core (Defenders spawned beyond the circle at a small
     angular gap descend onto it before the phase law has spread them, and the equal spacing is d_min itself)."""
     overrides: dict[str, object] = {"intruder.enabled": False, "duration_s": seconds}
     closest = {}
-    for label, extra in (("now", {}), ("session 4", SESSION4_SPACING)):
+    for label, extra in (("now", {}), ("unspaced", UNSPACED)):
         closest[label], together = phase1_closest_pair(load_scenario(f"swarm-{n}", {**overrides, **extra}), seed)
         assert together > seconds - 2.5  # the take-off ends within 2.5 s
-    assert closest["now"] >= 0.5 > closest["session 4"]
+    assert closest["now"] >= 0.5 > closest["unspaced"]
 
 
 def phase1_closest_pair(scenario: Scenario, seed: int) -> tuple[float, float]:
@@ -542,7 +542,7 @@ def test_alpha_terms_over_the_nearby_subset_equal_those_over_all(k: int) -> None
 
 
 def test_the_closing_floor_keeps_the_first_formation_clear_of_d_min() -> None:
-    """swarm.yaml's closing floor (0.55 m of arc, session 6): the phase law stops closing a gap that much short of
+    """swarm.yaml's closing floor (0.55 m of arc): the phase law stops closing a gap that much short of
     a neighbour, so the first formation of swarm-30 seed 1004 keeps its pairs >= 0.55 m apart (3D, true positions,
     whole swarm in PHASE1); with the former 0.3 m a Defender squeezed from behind closed to 0.52 m at t = 10 s."""
     seconds = 14.0

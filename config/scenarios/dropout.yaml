@@ -8,7 +8,7 @@
 # that bound the filter's efficiency is 1.04 here and 1.01 clean. The model's memory is a few scans,
 # which hold fewer fixes, and a run of dropped scans while the target starts from rest gives the largest
 # errors. The campaign's PCRB uses the same delivered schedule: seeds 0–19, bound 0.0266 m, RMSE 0.0280 m,
-# efficiency 1.06 (paper: 0.0209 m, 0.0211 m, 1.01). Session 4 (process_std x, y 0.01): seeds 0–19, bound
+# efficiency 1.06 (paper: 0.0209 m, 0.0211 m, 1.01). With process_std x, y 0.01 (now): seeds 0–19, bound
 # 0.0257 m (1.27× the paper's 0.0202 m), RMSE 0.0281 m (1.33× the paper's 0.0211 m), efficiency 1.10.
 base: paper
 sensors:

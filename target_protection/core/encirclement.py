@@ -20,7 +20,7 @@ gap-estimate RMSE rises 3.30° → 3.41° (the servo makes the neighbours' rates
 removes the extra ω Δt/τ of rate that the one-tick lead of the measured-phase placement adds
 through the position loop.
 
-Acceleration lead (decision, beyond SPEC §5.1; session 8). The vehicle's position loop, fed the waypoint and
+Acceleration lead (decision, beyond SPEC §5.1). The vehicle's position loop, fed the waypoint and
 the velocity feed-forward, lags a reference that accelerates at a by about a/ω_n² (0.06 s² here): 7 cm while
 Target 1 starts at 1.2 m/s², the same for every Defender, since they all follow the one target. A common
 shift moves each Defender's phase about the target differently (by its tangential component over r), so the

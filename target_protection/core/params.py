@@ -34,7 +34,7 @@ class TargetFilterParams:
     # Tuned with per-instant NEES/NIS on seeds >= 1000 (liekf.py): ω's and v's densities cover the teleop
     # command steps while driving (ω: ~1.7 rad²/s² every ~2.5 s ≈ 0.8 rad/s/√s as white noise; 0.9 before,
     # 0.6 now: with stops and starts modelled by the hold, 0.9 and v's 0.1 left steady driving at NEES ≈ 3.7);
-    # z_g is flat ground with a fixed marker. x, y 0.015 → 0.01 with zupt_entry_heading_std (session 4): that
+    # z_g is flat ground with a fixed marker. x, y 0.015 → 0.01 together with zupt_entry_heading_std: that
     # makes holds more uncertain, this the moving model less (NEES mean 5.7 → 6.0, in band 0.775 → 0.788 on
     # seeds 1000–1029; paper RMSE unchanged, ``stops`` Phase 1 RMSE +0.9 %).
     initial_std: tuple[float, ...] = (0.05, 0.05, math.pi, 0.5, 0.2, 0.05)
@@ -144,7 +144,7 @@ class PhaseFilterParams:
     # The centre the gaps are measured about: this weight on the scan's raw target vector, the rest on the
     # target filter's position at the scan's stamp (1.0: raw only, as SPEC §4 writes; phase_gaps.gap_centre),
     # around Target 1 and around Target 2: Target 2's filter error decorrelates twice as fast, and the gap
-    # filter averages it as it would the raw noise, so the raw vector only adds noise there. Session 6, with
+    # filter averages it as it would the raw noise, so the raw vector only adds noise there. Tuned with
     # estimate_std (closed loop, seeds 1000–1039; Phase 1 / Phase 2 gap RMSE): (0.5, 0.019 m) 3.070° / 2.704°,
     # (0.5, 0.025) 3.065 / 2.635, (0.6, 0.025) 3.062 / 2.693, (0.6, 0.03) 3.058 / 2.640, (0.7, 0.03) 3.066 /
     # 2.751, (0.4, 0.03) 3.102 / 2.643, (0.5, 0.04) 3.097 / 2.687

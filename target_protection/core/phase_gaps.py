@@ -40,9 +40,9 @@ Decisions (beyond the paper):
   against the truth, the recorded closed-loop inputs): α = 1 (raw), 0 (filter only), 0.5, 0.35 gave
   Phase 1 3.45°, 3.38°, 3.30°, 3.28° and Phase 2 3.25°, 2.86°, 3.06°, 2.99°. Closed loop with
   α = 0.35 and ``rate_std`` 0.15 (seeds 1000–1019): Phase 1 3.31° → 3.13°, Phase 2 3.25° → 2.95°.
-  Session 5, with the neighbours' phase law (closed loop, seeds 1000–1039): α = 0.2, 0.35, 0.5, 0.65, 0.8 gave
+  Re-tuned with the neighbours' phase law (closed loop, seeds 1000–1039): α = 0.2, 0.35, 0.5, 0.65, 0.8 gave
   Phase 1 3.153°, 3.091°, 3.070°, 3.074°, 3.087° but Phase 2 2.710°, 2.770°, 2.881°, 2.941°, 3.027°, so each
-  target has its own weight (``raw_centre_weight`` 0.5, 0.6 since session 6, about Target 1,
+  target has its own weight (``raw_centre_weight`` 0.5, now 0.6, about Target 1,
   ``raw_centre_weight_intruder`` 0.0 about Target 2; Phase 2 with 0.2, 0.1, 0.0: 2.759°, 2.727°, 2.704°;
   seeds 0–49: Phase 1 3.033° → 3.026°, Phase 2 2.672° → 2.542°). Why they differ, as far as measured:
   Target 2's filter error decorrelates twice as fast (horizontal autocorrelation 0.56 / 0.27 at 0.1 / 0.2 s,
@@ -57,7 +57,7 @@ Decisions (beyond the paper):
   outlying point would move the gaps by half its offset (``outliers`` scenario, Phase 1 11.5° at α 0.35,
   14.5° at 0.5, 6.9° with the rule; seeds 1000–1009). Not every refused point: the filter's 0.999 gate also refuses
   true points of a lagging track (NIS 17–20 in ``paper``, against 1600–8400 for the 1–2 m outliers), and
-  leaving those out too cost 0.02° in Phase 1. Session 6: ``estimate_std`` 0.019 → 0.03 m with α 0.5 → 0.6 (a
+  leaving those out too cost 0.02° in Phase 1. Then ``estimate_std`` 0.019 → 0.03 m with α 0.5 → 0.6 (a
   grid over both, closed loop, seeds 1000–1039, in params.py): Phase 1 3.070° → 3.058°, Phase 2 2.704° → 2.640°.
 * **Prediction with carried rates** (SPEC §4 allows "carry gap rates in the state"):
   ḋ_ahead = ω_k − ω_i = ω_d + c + β_k − ω_i and ḋ_behind = ω_i − ω_j = ω_i − ω_d − c − β_j, with
@@ -77,7 +77,7 @@ Decisions (beyond the paper):
   Tuned by replaying recorded closed-loop runs (seeds 1000–1009; a random walk for β instead of
   the Markov model was 0.2° worse in Phase 1, the tuning is flat within ±0.05° around the
   defaults) and checked in closed loop: d_ahead RMSE over seeds 1000–1039, Phase 1 4.64° → 3.30°,
-  Phase 2 4.69° → 3.15°. Re-tuned in session 3 (replays of seeds 1000–1003, then closed loop):
+  Phase 2 4.69° → 3.15°. Re-tuned later (replays of seeds 1000–1003, then closed loop):
   ``rate_std`` 0.25 → 0.15 rad/s (Phase 1 −0.08°; smaller process noise throughout was worse). What
   remains is steady, not transient (the error is flat over the time since phase entry, and yaw
   control has no part in it: the measurement is rotation-invariant under all-round view): the
@@ -103,7 +103,7 @@ Decisions (beyond the paper):
   seeds from 1000, law off / always / up to 2 scans missed / none missed: ``dropout`` 5.60° / 4.41° /
   4.48° / 5.12° (10 seeds), ``fov`` 5.96° / 6.88° / 6.16° / 6.15° (20 seeds; dominated by a few
   Defenders at 12–22°, in every variant).
-* **What still limits the gaps** (checked by replays of seeds 1000–1015, session 4). The error grows
+* **What still limits the gaps** (checked by replays of seeds 1000–1015). The error grows
   from 2.8° right after a scan to 3.4° before the next: the predicted gap rate is off by 0.25 rad/s RMS
   per gap (correlation −0.23 between the two gaps; it oscillates, autocorrelation 0 at 0.5 s and −0.24
   at 1 s). Its own part (≈ 0.1 rad/s) is the own target filter's velocity error seen tangentially;
@@ -113,10 +113,10 @@ Decisions (beyond the paper):
   second-order rate model fitted to that oscillation, or the circumcentre of the three Defenders as a
   gap centre were all no better (the last much worse: their radii differ), and Q, R, τ, α, the gate are
   flat within ±0.03°. (Those were models of the prediction, replayed. In the controller, a low-passed speed
-  for ω_d does help, session 7: it makes the neighbours' nominal rates agree, 0.084 → 0.030 rad/s RMS
+  for ω_d does help: it makes the neighbours' nominal rates agree, 0.084 → 0.030 rad/s RMS
   apart, so there is less of that rate error to predict; EncirclementParams.nominal_speed_time_constant.)
   A run's gap RMSE follows its target-filter RMSE (2.8° at 20 mm, 3.3° at 22–23 mm):
-  the target estimate is the lever. Session 5 (per-sample errors of closed-loop runs, seeds 1000–1039,
+  the target estimate is the lever. Per-sample errors of closed-loop runs (seeds 1000–1039,
   Phase 1): the error is spread evenly, not in transients: 2.8–3.2° RMS in every bin of the time since the
   start (1–5 s after take-off included) and of the time since the last (re-)initialization, with the true
   leader never changing, two neighbours and no missed scan throughout. It is the own Target 1 filter's
