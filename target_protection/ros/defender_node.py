@@ -130,6 +130,13 @@ class DefenderNode(Node):  # type: ignore[misc]
             self._publish_command(command)
         self._publish_telemetry(odometry.stamp)
 
+    def log_rejections(self) -> None:
+        """Log every input the brain refused and every event it counted, by reason (at shutdown: to the
+        console only, /rosout may be gone with the context)."""
+        counts = self.brain.rejections()
+        rclpy.logging.get_logger(self.get_logger().name).info("rejected inputs and counted events: "
+                               + (", ".join(f"{k}={v}" for k, v in sorted(counts.items())) or "none"))
+
     # ---------------------------------------------------------------- outputs
     def _publish_command(self, command: Command) -> None:
         position, velocity = self._messages.command(command, self._frames[topics.CMD_POSITION][0])
@@ -177,7 +184,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"defender_node {options.name}: invalid parameter: {error}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    spin_and_shut_down(node, lambda executor: executor.spin())
+    spin_and_shut_down(node, lambda executor: executor.spin(), node.log_rejections)
     return 0
 
 
