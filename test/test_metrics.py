@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from target_protection.analysis.consistency import chi2_band, consistency_summary
+from target_protection.analysis.consistency import chi2_band, consistency_summary, scan_instant
 from target_protection.analysis.metrics import (
     compute_metrics,
     count_collisions,
@@ -137,3 +137,19 @@ def test_consistency_band_accepts_chi2_samples_and_rejects_scaled_ones() -> None
     assert good["nees_in_band_fraction"] > 0.9 and good["nis_in_band_fraction"] > 0.9
     bad = consistency_summary(runs(2.0))
     assert bad["nees_in_band_fraction"] < 0.1
+
+
+@pytest.mark.parametrize("offset_ticks", range(10))
+def test_each_run_gives_one_value_per_instant_whatever_its_scan_offset(offset_ticks: int) -> None:
+    """Updates at k/10 + offset/100 s (a Defender's scan phase, 0–9 ticks) fall one per scan period: a single
+    run has no instant seen twice (min_runs=2 leaves it out), and 4 such runs make every instant an average of 4."""
+    ticks = np.arange(300) * 10 + offset_ticks
+    t = ticks / 100.0
+    assert [scan_instant(x) for x in t] == list(range(300))
+    run = np.stack([t, np.zeros_like(t), np.full_like(t, 6.0), np.full_like(t, 3.0)], axis=1)
+    assert consistency_summary([run])["instants"] == 0
+    four = consistency_summary([run] * 4)
+    assert four["instants"] == 300 and four["nees_in_band_fraction"] == 1.0
+    # A run whose updates bunch (two in one period) still counts once there.
+    bunched = np.vstack([run, run[:1] + np.array([0.001, 0.0, 100.0, 100.0])])
+    assert consistency_summary([bunched] * 4)["nees_in_band_fraction"] == 1.0

@@ -2,7 +2,8 @@
 
 NEES (6 dof) and NIS (3 dof) of the Target 1 filter at its PHASE1 updates are averaged across the M
 runs at each instant (runs aligned by time since start, per Defender index, on the 0.1 s scan grid).
-An instant is *in band* when that average lies in [χ²₀.₀₂₅(M·dof), χ²₀.₉₇₅(M·dof)] / M.
+An instant is *in band* when that average lies in [χ²₀.₀₂₅(M·dof), χ²₀.₉₇₅(M·dof)] / M. An instant is a
+scan period (:func:`scan_instant`), holding at most one update of each run.
 """
 
 from __future__ import annotations
@@ -22,6 +23,16 @@ from target_protection.core.liekf import nees
 NEES_DOF = 6
 NIS_DOF = 3
 SCAN_PERIOD_S = 0.1
+
+
+def scan_instant(t: float) -> int:
+    """Index of the scan period [k T, (k + 1) T) holding the update time ``t`` (s), T = SCAN_PERIOD_S.
+
+    Each Defender's scans come at its own offset within the period (0–9 control ticks), so the instant
+    is the period, not the nearest multiple of T: rounding put an offset of half a period into either
+    neighbour by the float error of t / T, two updates of one run into one instant. The 1e-6 absorbs
+    that error of the tick times k/100."""
+    return math.floor(t / SCAN_PERIOD_S + 1e-6)
 
 
 def consistency_sample(t: float, i: int, brain: DefenderBrain, odom_from_world: FloatArray,
@@ -49,8 +60,12 @@ def consistency_summary(samples: Sequence[FloatArray], min_runs: int = 2) -> dic
     ``min_runs`` runs are left out (no average to test)."""
     groups: dict[tuple[int, int], list[tuple[float, float]]] = defaultdict(list)
     for run in samples:
+        taken: set[tuple[int, int]] = set()
         for t, defender, nees_value, nis_value in np.asarray(run).reshape(-1, 4):
-            groups[(round(t / SCAN_PERIOD_S), int(defender))].append((nees_value, nis_value))
+            key = (scan_instant(t), int(defender))
+            if key not in taken:  # one value per run at each instant (latency jitter can bunch two updates)
+                taken.add(key)
+                groups[key].append((nees_value, nis_value))
     nees_in = nis_in = instants = 0
     all_nees: list[float] = []
     all_nis: list[float] = []
