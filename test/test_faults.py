@@ -6,8 +6,10 @@ import itertools
 import math
 import os
 import signal
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -295,45 +297,104 @@ def test_rejections_namespace_every_filters_counters() -> None:
     assert sum(counts.values()) == expected
 
 
-def test_defender_node_republishes_the_last_command_at_a_refused_odometry_stamp() -> None:
-    """A refused odometry sample (out of order, a far time jump) steps nothing, but the node still answers it
-    with the last set-point at its stamp (a lock-stepped emulator waits for one per sample)."""
+class _RecordingNode:
+    """A DefenderNode called directly (no graph: a private context, no discovery), its commands recorded."""
+
+    def __init__(self, node: Any) -> None:
+        from target_protection.io import messages as msgconv
+
+        self.node = node
+        self.published: list[tuple[str, Any]] = []
+        for topic in ("cmd/position", "cmd/velocity"):
+            node._pub[topic] = type("Recorder", (), {"publish": lambda _, m, k=topic: self.published.append((k, m))})()
+        self.steps: list[float] = []
+        step = node.brain.step
+        node.brain.step = lambda t: self.steps.append(t) or step(t)
+        self.messages = msgconv.Messages(msgconv.RclpyTypes())
+        self.position = np.array([0.2, -0.3, 0.0])
+
+    def odometry(self, t: float, quaternion: tuple[float, float, float, float] | None = None) -> None:
+        message = self.messages.odometry(Odometry(t, self.position, np.eye(3), np.zeros(3)), "d1/odom", "d1/base_link")
+        if quaternion is not None:
+            o = message.pose.pose.orientation
+            o.x, o.y, o.z, o.w = quaternion
+        self.node._on_odometry(message)
+
+    def commands(self) -> list[Any]:
+        from target_protection.io import messages as msgconv
+
+        pairs = zip(self.published[::2], self.published[1::2], strict=True)
+        return [msgconv.to_command(p, v) for (_, p), (_, v) in pairs]
+
+
+@pytest.fixture
+def recording_node() -> Iterator[_RecordingNode]:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     import rclpy
     from rclpy.context import Context
 
-    from target_protection.io import messages as msgconv
     from target_protection.ros.defender_node import DefenderNode
 
     context = Context()
     rclpy.init(context=context, domain_id=1 + os.getpid() % 100)  # no discovery needed: direct calls
     try:
         node = DefenderNode("d1", context=context)
-        published: list[tuple[str, object]] = []
-        for topic in ("cmd/position", "cmd/velocity"):
-            node._pub[topic] = type("Recorder", (), {"publish": lambda self, m, k=topic: published.append((k, m))})()
-        steps: list[float] = []
-        step = node.brain.step
-        node.brain.step = lambda t: steps.append(t) or step(t)
-        messages = msgconv.Messages(msgconv.RclpyTypes())
-        rotation, position = np.eye(3), np.array([0.2, -0.3, 0.0])
-
-        def feed(t: float) -> None:
-            odometry = Odometry(t, position, rotation, np.zeros(3))
-            node._on_odometry(messages.odometry(odometry, "d1/odom", "d1/base_link"))
-
-        for t in (1.0, 1.01, 1.005, 1.02, 5.0, 1.03):
-            feed(t)
-        assert steps == [1.0, 1.01, 1.02, 1.03]
-        assert node.brain.counters["odometry_out_of_order"] == 1 and node.brain.counters["odometry_time_jump"] == 1
-        commands = [msgconv.to_command(p, v) for (_, p), (_, v) in zip(published[::2], published[1::2], strict=True)]
-        assert [c.stamp for c in commands] == [pytest.approx(t) for t in (1.0, 1.01, 1.005, 1.02, 5.0, 1.03)]
-        for republished, last in ((commands[2], commands[1]), (commands[4], commands[3])):
-            np.testing.assert_allclose(republished.position, last.position, atol=1e-12)
-            np.testing.assert_allclose(republished.velocity, last.velocity, atol=1e-12)
+        yield _RecordingNode(node)
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_defender_node_republishes_the_last_command_at_a_refused_odometry_stamp(recording_node: _RecordingNode) -> None:
+    """A refused odometry sample (out of order, a far time jump, a zero orientation) steps nothing, but the node
+    still answers it with the last set-point at its stamp (a lock-stepped emulator waits for one per sample)."""
+    r = recording_node
+    for t in (1.0, 1.01, 1.005, 1.02, 5.0, 1.03):
+        r.odometry(t)
+    r.odometry(1.04, quaternion=(0.0, 0.0, 0.0, 0.0))  # a driver before it has an attitude: no exception
+    r.odometry(1.05, quaternion=(0.0, 0.0, math.nan, 1.0))
+    r.odometry(1.06)
+    assert r.steps == [1.0, 1.01, 1.02, 1.03, 1.06]
+    counters = r.node.brain.counters
+    assert counters["odometry_out_of_order"] == 1 and counters["odometry_time_jump"] == 1
+    assert counters["odometry_bad_orientation"] == 2
+    commands = r.commands()
+    assert [c.stamp for c in commands] == [pytest.approx(t) for t in (1.0, 1.01, 1.005, 1.02, 5.0, 1.03, 1.04, 1.05,
+                                                                       1.06)]
+    for republished, last in ((2, 1), (4, 3), (6, 5), (7, 5)):
+        np.testing.assert_allclose(commands[republished].position, commands[last].position, atol=1e-12)
+        np.testing.assert_allclose(commands[republished].velocity, commands[last].velocity, atol=1e-12)
+
+
+def test_defender_node_hands_far_future_scans_to_the_brain_to_refuse(recording_node: _RecordingNode) -> None:
+    """A scan stamped beyond MAX_ODOMETRY_GAP_S past the odometry is refused and counted at the next tick, not
+    buffered for ever; one a tick ahead waits for the odometry that reaches its stamp."""
+    from target_protection.core.types import SensorScan
+
+    r = recording_node
+    node = r.node
+    r.odometry(1.0)
+    for stamp in (1.01, 500.0, 501.0):
+        ground, _, friendlies = r.messages.scan(SensorScan(stamp, np.array([0.5, 0.0, -0.3]), None,
+                                                           np.zeros((0, 3))), "d1/base_link")
+        node._on_sensing("sensing/target_ground", ground)
+        node._on_sensing("sensing/friendlies", friendlies)
+    r.odometry(1.005)
+    assert list(node._pending) == [1_010_000_000] and not node.brain.ground.initialized
+    assert node.brain.counters["scan_from_future"] == 2
+    r.odometry(1.01)
+    assert node._pending == {} and node.brain.ground.initialized
+
+
+def test_defender_node_accepts_rclpys_own_parameters(recording_node: _RecordingNode) -> None:
+    """use_sim_time (and any parameter that is not the brain's) is rclpy's business: the brain does not refuse it."""
+    from rclpy.parameter import Parameter
+
+    node = recording_node.node
+    assert node.set_parameters([Parameter("use_sim_time", value=True)])[0].successful
+    assert node.get_parameter("use_sim_time").value is True
+    refused = node.set_parameters([Parameter("encirclement.k_phi", value=-1.0)])[0]
+    assert not refused.successful and "encirclement.k_phi" in refused.reason
 
 
 # ------------------------------------------------------------------------------------------ degraded sensing

@@ -5,13 +5,15 @@ namespace's ``odom`` and ``sensing/*`` (and ``/clock`` through ``use_sim_time``)
 ``cmd/*``, ``estimate/*`` and ``mission/*`` (topic table: :mod:`target_protection.io.topics`).
 
 Timing: every accepted odometry message is one control tick at its stamp (a refused one — out of
-order, a time jump, not finite: counted by the brain — steps nothing and republishes the last
+order, a time jump, not finite, a zero orientation: counted — steps nothing and republishes the last
 set-point at its stamp, since a lock-stepped emulator waits for one per sample). Before stepping, the node hands
 the brain every complete buffered scan: the three sensing topics of a scan share its capture stamp
 and may arrive in any order; the emulator publishes ``sensing/friendlies`` last (and for every
 scan), so a scan is complete when its friendlies message is in, or at the latest when newer
-odometry arrives (the brain processes it at its capture stamp either way). No wall-clock timer
-drives any logic.
+odometry arrives (the brain processes it at its capture stamp either way). A scan stamped more than
+:data:`~target_protection.core.brain.MAX_ODOMETRY_GAP_S` ahead of the odometry is handed over at once, and
+refused by the brain as from the future. No wall-clock timer drives any logic. The brain's counts of
+refused inputs are logged at shutdown.
 
 Parameters: every field of :class:`~target_protection.core.params.DefenderParams` under its dotted
 name (``encirclement.k_phi``), declared with a descriptor, loadable from ``config/defender.yaml``
@@ -34,7 +36,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from target_protection.core.brain import RUNTIME_SECTIONS, DefenderBrain
+from target_protection.core.brain import MAX_ODOMETRY_GAP_S, RUNTIME_SECTIONS, DefenderBrain
 from target_protection.core.params import DefenderParams
 from target_protection.core.types import Command, Phase
 from target_protection.core.validation import ParameterError, dotted_to_nested, flatten_dataclass, from_mapping
@@ -43,6 +45,9 @@ from target_protection.io import topics
 from target_protection.io.messages import Messages, RclpyTypes
 from target_protection.io.params_file import params_file_text, ros_value
 from target_protection.ros.process import spin_and_shut_down, split_ros_args
+
+_SCAN_WAIT_NS = round(MAX_ODOMETRY_GAP_S * 1e9)
+"""A scan stamped this far (ns) past the newest odometry is not waited for: the brain refuses it as from the future."""
 
 
 def _core_value(value: Any) -> Any:
@@ -57,6 +62,7 @@ class DefenderNode(Node):  # type: ignore[misc]
         super().__init__("defender", namespace=topics.check_namespace(name), context=context,
                          parameter_overrides=list(parameter_overrides or []))
         self.defender = name
+        self._keys = frozenset(flatten_dataclass(DefenderParams()))  # the brain's parameters (not rclpy's own)
         self._declare_parameters()
         self.brain = DefenderBrain(self._parameters_from_ros({}))
         defaults = flatten_dataclass(DefenderParams())
@@ -91,13 +97,16 @@ class DefenderNode(Node):  # type: ignore[misc]
             self.declare_parameter(key, ros_value(value), descriptor)
 
     def _parameters_from_ros(self, changes: dict[str, Any]) -> DefenderParams:
-        current = {key: _core_value(self.get_parameter(key).value) for key in flatten_dataclass(DefenderParams())}
+        current = {key: _core_value(self.get_parameter(key).value) for key in self._keys}
         current.update(changes)
         return from_mapping(DefenderParams, dotted_to_nested(current))
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: _core_value(p.value) for p in parameters if p.name in self._keys}
+        if not changes:  # rclpy's own (use_sim_time, ...): not the brain's to judge
+            return SetParametersResult(successful=True)
         try:
-            self.brain.reconfigure(self._parameters_from_ros({p.name: _core_value(p.value) for p in parameters}))
+            self.brain.reconfigure(self._parameters_from_ros(changes))
         except ParameterError as error:
             return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
@@ -108,18 +117,24 @@ class DefenderNode(Node):  # type: ignore[misc]
         self._pending.setdefault(stamp, {})[key] = message
 
     def _on_odometry(self, message: Any) -> None:
-        odometry = msgconv.to_odometry(message)
-        if not self.brain.on_odometry(odometry):
+        try:
+            odometry = msgconv.to_odometry(message)
+        except ValueError:  # a zero or non-finite orientation (a driver not yet initialized): no pose
+            self.brain.counters.add("odometry_bad_orientation")
+            odometry = None
+        if odometry is None or not self.brain.on_odometry(odometry):
             # Refused (counted by the brain): its stamp is no tick to step the brain at, nor evidence
             # that a buffered scan is complete. A lock-stepped world still waits for one set-point per
             # odometry sample: the last one again, at this stamp.
             if self._last_command is not None:
-                self._publish_command(replace(self._last_command, stamp=odometry.stamp))
+                self._publish_command(replace(self._last_command, stamp=msgconv.stamp_of(message)))
             return
         now = msgconv.to_nanoseconds(odometry.stamp)
         # A scan is complete once its friendlies message (published last, every scan) is in, or once
-        # newer odometry shows that nothing more of it can be on the way.
-        ready = [s for s, parts in self._pending.items() if s < now or (s == now and "sensing/friendlies" in parts)]
+        # newer odometry shows that nothing more of it can be on the way. One stamped far ahead of the
+        # odometry is handed over too, for the brain to refuse (and count) instead of piling up here.
+        ready = [s for s, parts in self._pending.items()
+                 if s < now or (s == now and "sensing/friendlies" in parts) or s > now + _SCAN_WAIT_NS]
         for stamp in sorted(ready):
             parts = self._pending.pop(stamp)
             self.brain.on_scan(msgconv.to_scan(msgconv.from_nanoseconds(stamp), parts.get("sensing/target_ground"),
