@@ -110,6 +110,7 @@ def test_swarm_runs_one_process_per_defender_and_leaves_none(tmp_path: Path) -> 
     for name in scenario.defender_names:
         log_text = (tmp_path / "logs" / f"{name}.log").read_text()
         assert "parameters differing from the defaults:" in log_text and "encirclement.k_omega=1.3" in log_text
+        assert "rejected inputs and counted events: " in log_text  # logged as the process shuts down
     assert len(set(pids.values())) == len(pids) == 4 and os.getpid() not in pids.values()
     for pid in pids.values():
         with pytest.raises(ProcessLookupError):
@@ -123,6 +124,27 @@ def test_swarm_runs_one_process_per_defender_and_leaves_none(tmp_path: Path) -> 
     metrics = compute_metrics(log)
     assert metrics["phases"]["phase1"]["duration_s"] > 5.0
     assert all(v is not None and v < 0.06 for v in metrics["phases"]["phase1"]["target_rmse_m"].values())
+
+
+def test_swarm_fails_when_the_emulator_dies_without_an_outcome(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An emulator that exits before the run's outcome fails the launch (a RuntimeError naming its log), instead
+    of metrics from a partial bag; a tick_stats.json left by an earlier run is not reported as this one's."""
+    import sys
+
+    from target_protection.ros import swarm
+
+    spawn = swarm.Children.spawn
+
+    def crashing(self: swarm.Children, label: str, argv: list[str]) -> None:
+        spawn(self, label, [sys.executable, "-c", "raise SystemExit(3)"] if label == "emulator" else argv)
+
+    monkeypatch.setattr(swarm.Children, "spawn", crashing)
+    (tmp_path / "tick_stats.json").write_text("{}")
+    overrides = ["duration_s=4", "intruder.attack_start_s=3"]
+    with pytest.raises(RuntimeError, match=r"emulator exited \(code 3\) without an outcome.*emulator.log"):
+        swarm.run_swarm("paper", overrides, load_scenario("paper", parse_overrides(overrides)), 7, tmp_path, rate=0,
+                        wall_timeout_s=60)
+    assert not (tmp_path / "tick_stats.json").exists()
 
 
 REPO = Path(__file__).resolve().parents[1]

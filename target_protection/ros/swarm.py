@@ -204,6 +204,7 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
     domain = isolated_domain()
     out.mkdir(parents=True, exist_ok=True)
     stats_file = out / "tick_stats.json"
+    stats_file.unlink(missing_ok=True)  # a run that fails before writing it must not report the last one's
     children = Children(out / "logs", domain)
     context = Context()
     rclpy.init(context=context, domain_id=domain)
@@ -252,6 +253,9 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
             record["achieved_rate"] = recorder.now_s / (time.monotonic() - clock_started) if cpu.started else None
             for _ in range(50):  # the last messages in flight
                 executor.spin_once(timeout_sec=0.02)
+            if recorder.outcome is None:
+                raise RuntimeError(f"the emulator exited (code {emulator.poll()}) without an outcome: see "
+                                   f"{children.logs / 'emulator.log'}")
             record["outcome"] = recorder.outcome
             record["messages"] = recorder.messages
             record["wall_time_s"] = time.monotonic() - started
