@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -14,7 +15,7 @@ from target_protection.analysis.metrics import (
     returning_mask,
     true_ahead_gaps,
 )
-from target_protection.analysis.runlog import PHASE_CODE, RunLog, allocate, world_to_odom
+from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, world_to_odom
 from target_protection.analysis.summary import flatten, statistics
 from target_protection.core.types import Phase
 
@@ -88,6 +89,28 @@ def test_containment_fails_with_a_gap_over_180_degrees() -> None:
     phase1 = compute_metrics(log)["phases"]["phase1"]
     assert phase1["containment_fraction"] == 0.0
     assert phase1["true_gap_max_deg"] == pytest.approx(240.0)
+
+
+def test_a_lone_defender_contains_nothing() -> None:
+    """Once two of three Defenders are gone (the log's ABSENT), no sample counts as contained: one Defender
+    surrounds nothing, although it has no gap over 180° either."""
+    log = circle_log()
+    log.phase[100:, 1:] = ABSENT
+    log.defender_position[100:, 1:] = np.nan
+    assert compute_metrics(log)["phases"]["phase1"]["containment_fraction"] == pytest.approx(0.5)
+
+
+def test_a_lost_sample_does_not_stretch_the_sample_period() -> None:
+    """The period is the median interval: a bag that lost its second truth sample still has 10 ms, and Phase 1
+    still lasts what its samples cover."""
+    log = circle_log()
+    samples = len(log.t)
+    keep = np.r_[0, 2:samples]
+    trimmed = dataclasses.replace(log, **{f.name: value[keep] for f in dataclasses.fields(log)
+                                          if isinstance(value := getattr(log, f.name), np.ndarray)
+                                          and value.shape[:1] == (samples,)})
+    assert trimmed.dt == pytest.approx(0.01)
+    assert compute_metrics(trimmed)["phases"]["phase1"]["duration_s"] == pytest.approx(1.99)
 
 
 def test_collisions_are_counted_as_events_outside_neutralization() -> None:

@@ -266,7 +266,9 @@ def _phase_metrics(log: RunLog, key: str, phase: Phase, returning: BoolArray) ->
     result["true_gap_max_deg"] = _extreme(np.degrees(gaps), np.max)
     result["formation_error_deg"] = _rms(np.degrees(gaps - nominal[:, None]))
     largest = np.nanmax(np.where(np.isfinite(gaps), gaps, -np.inf), axis=1)
-    result["containment_fraction"] = float(np.mean(largest < np.pi))
+    # Contained only where shown: two gaps at least (a lone Defender surrounds nothing), none reaching π.
+    shown = np.isfinite(gaps).sum(axis=1) >= 2
+    result["containment_fraction"] = float(np.mean(shown & (largest < np.pi)))
     radial = np.linalg.norm(positions[..., :2] - centre[swarm][:, None, :2], axis=-1)
     radial = np.where(active[swarm], radial, np.nan)
     result["radius_min_m"] = _extreme(radial, np.min)

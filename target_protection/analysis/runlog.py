@@ -86,7 +86,8 @@ class RunLog:
 
     @property
     def dt(self) -> float:
-        return float(self.t[1] - self.t[0]) if len(self.t) > 1 else 0.01
+        """Sample period, s: the median interval (a bag's lost samples must not stretch it), 0.01 s before two."""
+        return float(np.median(np.diff(self.t))) if len(self.t) > 1 else 0.01
 
     @property
     def n(self) -> int:
