@@ -16,7 +16,7 @@ from target_protection.analysis.metrics import (
     true_ahead_gaps,
 )
 from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, world_to_odom
-from target_protection.analysis.summary import flatten, statistics
+from target_protection.analysis.summary import flatten, format_run_summary, statistics
 from target_protection.core.types import Phase
 
 
@@ -176,3 +176,12 @@ def test_each_run_gives_one_value_per_instant_whatever_its_scan_offset(offset_ti
     # A run whose updates bunch (two in one period) still counts once there.
     bunched = np.vstack([run, run[:1] + np.array([0.001, 0.0, 100.0, 100.0])])
     assert consistency_summary([bunched] * 4)["nees_in_band_fraction"] == 1.0
+
+
+def test_the_run_summary_puts_the_papers_event_times_beside_ours() -> None:
+    metrics = compute_metrics(circle_log())
+    metrics["event_times_s"].update(attack_start=33.0, phase2_start=40.5, neutralization_start=61.25)
+    text = format_run_summary(metrics)
+    assert "phase 2 began 7.500 s after the attack (paper 4.1), neutralization at 61.250 s (paper 43.6)" in text
+    metrics["event_times_s"].update(phase2_start=None)
+    assert "phase 2 began - s after the attack" in format_run_summary(metrics)

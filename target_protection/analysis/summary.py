@@ -66,15 +66,25 @@ def _per_defender(value: Any) -> str:
     return str(value)
 
 
+def _delay(events: Mapping[str, float | None], start: str, end: str) -> float | None:
+    """Seconds from event ``start`` to event ``end``; None unless both happened."""
+    begin, finish = events.get(start), events.get(end)
+    return None if begin is None or finish is None else finish - begin
+
+
 def format_run_summary(metrics: Mapping[str, Any]) -> str:
     """A readable table of one run, our numbers beside the paper's and the project's targets."""
+    events = metrics["event_times_s"]
     lines = [
         f"scenario {metrics['scenario']}  seed {metrics['seed']}  outcome {metrics['outcome']}  "
         f"sim {metrics['sim_time_s']:.1f} s  realtime x{_per_defender(metrics['realtime_factor'])}  "
         f"collisions {metrics['collisions']}",
         "events (s): " + ", ".join(
-            f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in metrics["event_times_s"].items()
+            f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in events.items()
         ) + f"; detection latency {_per_defender(metrics['detection_latency_s'])} s",
+        f"phase 2 began {_per_defender(_delay(events, 'attack_start', 'phase2_start'))} s after the attack "
+        f"(paper {PAPER['phase2_delay_s']}), neutralization at {_per_defender(events['neutralization_start'])} s "
+        f"(paper {PAPER['event_times_s.neutralization_start']})",
         f"{'metric':34s} {'ours':28s} {'paper':20s} target",
     ]
     for phase, values in metrics["phases"].items():

@@ -13,10 +13,11 @@ stamp, or ``tick_timeout_s`` of wall time (counted as a late tick), before the n
 dropped for being slow.
 
 Not bit-identical to the headless run (use ``replay --offline`` for that): the node hands a scan to
-its brain at the first odometry newer than the scan's stamp (see
-:mod:`~target_protection.ros.defender_node`), one tick after the headless runner does; the brain
-processes it at its capture stamp, so target estimates differ only at ticks with a fresh scan, and
-the phase-gap filter (which takes a scan when it is handed over) runs one tick behind. A bag recorded
+its brain at the odometry of the scan's tick if the scan's last message (friendlies) came before it,
+else at the next odometry (see :mod:`~target_protection.ros.defender_node`), one tick after the headless
+runner; the brain processes it at its capture stamp either way, so a late scan moves the target
+estimates only at its own tick, while the phase-gap filter and the mission (which take a scan when it
+is handed over) see it one tick late. A bag recorded
 by ``swarm`` replays to the swarm's own estimates (the same node code on the same inputs).
 """
 
