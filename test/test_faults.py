@@ -410,6 +410,43 @@ def test_degraded_scenario_loads_and_runs(name: str) -> None:
         assert all(v is not None and v < 0.1 for v in rmse.values())
 
 
+_NODE_STAND_IN = "from target_protection.ros.process import die_with_launcher; die_with_launcher(); " \
+                 "import time; time.sleep(60)"
+
+
+def test_a_launchers_children_die_with_it(tmp_path: Path) -> None:
+    """A child spawned by Children (as every node is) gets SIGTERM when its launcher is killed; one that finds its
+    launcher already gone (parent pid differs) exits at once."""
+    import subprocess
+    import sys
+    import time
+
+    launcher = (f"import sys; from pathlib import Path; from target_protection.ros.swarm import Children; "
+                f"c = Children(Path({str(tmp_path)!r}), 150); "
+                f"c.spawn('node', [sys.executable, '-c', {_NODE_STAND_IN!r}]); "
+                f"print(c.pids['node'], flush=True); import time; time.sleep(60)")
+    parent = subprocess.Popen([sys.executable, "-c", launcher], stdout=subprocess.PIPE, text=True)
+    assert parent.stdout is not None
+    child = int(parent.stdout.readline())
+    time.sleep(1.0)  # the child is past its prctl
+    assert Path(f"/proc/{child}/stat").read_text().split()[2] != "Z"  # running, not exited
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the child outlived its launcher")
+    orphaned = {**os.environ, "TARGET_PROTECTION_LAUNCHER_PID": "1"}  # not this child's parent
+    orphan = subprocess.run([sys.executable, "-c", _NODE_STAND_IN], env=orphaned, timeout=30, capture_output=True)
+    assert orphan.returncode == 1 and orphan.stderr == b""
+
+
 # ------------------------------------------------------------------------------------------ ROS: loss kills
 
 def test_swarm_kills_a_lost_defender_at_its_loss_time(tmp_path: Path) -> None:

@@ -44,7 +44,7 @@ from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.messages import Messages, RclpyTypes
 from target_protection.io.params_file import params_file_text, ros_value
-from target_protection.ros.process import spin_and_shut_down, split_ros_args
+from target_protection.ros.process import die_with_launcher, spin_and_shut_down, split_ros_args
 
 _SCAN_WAIT_NS = round(MAX_ODOMETRY_GAP_S * 1e9)
 """A scan stamped this far (ns) past the newest odometry is not waited for: the brain refuses it as from the future."""
@@ -182,6 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``defender_node --name d1 [--ros-args --params-file config/defender.yaml ...]``."""
     import argparse
 
+    die_with_launcher()
     own, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(prog="defender_node", description="One Defender's node (its own namespace).")
     parser.add_argument("--name", help="Defender name and namespace, e.g. d1")

@@ -36,7 +36,7 @@ from target_protection.core.types import Command
 from target_protection.io import messages as msgconv
 from target_protection.io import topics
 from target_protection.io.messages import Messages, RclpyTypes
-from target_protection.ros.process import spin_and_shut_down, split_ros_args
+from target_protection.ros.process import die_with_launcher, spin_and_shut_down, split_ros_args
 from target_protection.sim.scenario import Scenario
 from target_protection.sim.world import World
 
@@ -288,6 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from target_protection.core.validation import ParameterError
     from target_protection.sim.scenario import available_scenarios, load_scenario, parse_overrides
 
+    die_with_launcher()
     own, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(prog="emulator_node", description="The simulated lab on ROS 2.")
     parser.add_argument("--scenario", default="paper", metavar="NAME_OR_PATH",

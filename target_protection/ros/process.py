@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import ctypes
 import gc
+import os
+import signal
 import sys
 from collections.abc import Callable, Sequence
 
@@ -10,6 +13,22 @@ import rclpy
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
+
+LAUNCHER_PID_ENV = "TARGET_PROTECTION_LAUNCHER_PID"
+"""Environment variable a launcher (:class:`~target_protection.ros.swarm.Children`) sets to its pid."""
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_launcher() -> None:
+    """In a node process started by a launcher (:data:`LAUNCHER_PID_ENV` set): get SIGTERM when the launcher
+    dies (Linux prctl PR_SET_PDEATHSIG), or exit now if it already has. Called by the node itself, after exec:
+    a ``preexec_fn`` would run Python between fork and exec in a launcher whose DDS threads may hold locks."""
+    launcher = os.environ.get(LAUNCHER_PID_ENV)
+    if launcher is None:
+        return
+    ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != int(launcher):  # it died before the prctl: no signal will come
+        sys.exit(1)
 
 
 def split_ros_args(argv: Sequence[str] | None) -> tuple[list[str], list[str]]:
@@ -40,5 +59,5 @@ def spin_and_shut_down(node: Node, spin: Callable[[Executor], None], finish: Cal
         if finish is not None:
             finish()
         executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        node.destroy_node()  # type: ignore[no-untyped-call]
+        rclpy.try_shutdown()  # type: ignore[attr-defined]

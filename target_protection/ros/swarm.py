@@ -4,8 +4,9 @@ The children run in an isolated DDS domain on localhost (a fresh ``ROS_DOMAIN_ID
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``). This process records every topic of the table from raw
 CDR subscriptions (the offered QoS profiles go into the bag's metadata), waits for the emulator's
 outcome event, then stops every child: SIGINT, then SIGTERM, then SIGKILL, each after a grace period.
-Children also get ``PR_SET_PDEATHSIG`` so that none outlives a crashed launcher. Metrics and figures
-are then computed from the bag with the same code as ``simulate``.
+Children set ``PR_SET_PDEATHSIG`` (:func:`~target_protection.ros.process.die_with_launcher`) so that none
+outlives a crashed launcher. Metrics and figures are then computed from the bag with the same code as
+``simulate``.
 
 Defender loss (scenario ``loss``): the emulator removes a lost Defender's vehicle at its loss time (sim
 time) and announces it on ``/truth/events`` (``removed:<name>``); on that event the launcher kills the
@@ -20,7 +21,6 @@ time from ``/proc/<pid>/stat``), so process start-up (imports, DDS discovery) do
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import functools
 import json
 import os
@@ -42,6 +42,7 @@ from target_protection.io import topics
 from target_protection.io.bag import BagRecorder
 from target_protection.io.messages import RclpyTypes
 from target_protection.io.params_file import write_params_file
+from target_protection.ros.process import LAUNCHER_PID_ENV
 from target_protection.sim.scenario import Scenario
 
 _GRACE_S = 3.0
@@ -124,12 +125,6 @@ class RecorderNode(Node):  # type: ignore[misc]
             self.removed.append((event.removeprefix("removed:"), float(document["t"])))
 
 
-def _die_with_parent() -> None:
-    """In the child, before exec: get SIGTERM when the launcher dies (Linux prctl PR_SET_PDEATHSIG)."""
-    libc = ctypes.CDLL(None)
-    libc.prctl(1, signal.SIGTERM)
-
-
 def isolated_domain() -> int:
     """A DDS domain id for this launcher's children (one per launcher process, 100-199)."""
     return 100 + os.getpid() % 100
@@ -137,19 +132,20 @@ def isolated_domain() -> int:
 
 class Children:
     """The OS processes of one launch: each child in DDS domain ``domain`` on localhost only, its
-    stdout and stderr in ``logs/<label>.log``, killed with the launcher (``PR_SET_PDEATHSIG``).
+    stdout and stderr in ``logs/<label>.log``, killed with the launcher (the node's own
+    ``PR_SET_PDEATHSIG``, :data:`~target_protection.ros.process.LAUNCHER_PID_ENV`).
     :meth:`stop` ends them all: SIGINT, then SIGTERM, then SIGKILL, each after a grace period."""
 
     def __init__(self, logs: Path, domain: int) -> None:
         self.logs = logs
-        self.env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+        self.env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+                    LAUNCHER_PID_ENV: str(os.getpid())}
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
         logs.mkdir(parents=True, exist_ok=True)
 
     def spawn(self, label: str, argv: list[str]) -> None:
         with (self.logs / f"{label}.log").open("wb") as log:
-            self.processes[label] = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT,
-                                                     preexec_fn=_die_with_parent)
+            self.processes[label] = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT)
 
     def spawn_defender(self, name: str, params_file: Path | None = None) -> None:
         """A ``defender_node`` for Defender ``name`` on sim time, with ``params_file`` if given."""
