@@ -126,6 +126,21 @@ def test_swarm_runs_one_process_per_defender_and_leaves_none(tmp_path: Path) -> 
     assert all(v is not None and v < 0.06 for v in metrics["phases"]["phase1"]["target_rmse_m"].values())
 
 
+def test_launches_side_by_side_get_their_own_domains() -> None:
+    """isolated_graph reserves its domain id until the end: a second launch meanwhile (a parallel replay) gets
+    another, and the id is free again afterwards; each context is localhost-only and shut down at the end."""
+    from target_protection.ros.swarm import isolated_graph
+
+    with isolated_graph() as (first, context):
+        assert context.ok() and 100 <= first < 200
+        assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+        with isolated_graph() as (second, _):
+            assert second != first
+    assert not context.ok()
+    with isolated_graph() as (again, _):
+        assert again == first
+
+
 def test_swarm_fails_when_the_emulator_dies_without_an_outcome(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """An emulator that exits before the run's outcome fails the launch (a RuntimeError naming its log), instead
     of metrics from a partial bag; a tick_stats.json left by an earlier run is not reported as this one's."""

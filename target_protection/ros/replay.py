@@ -31,7 +31,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import rclpy
 import yaml
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -45,7 +44,7 @@ from target_protection.io import topics
 from target_protection.io.bag import FORMAT, BagError, BagRecorder, read_inputs
 from target_protection.io.messages import Messages, RclpyTypes
 from target_protection.io.params_file import write_params_file
-from target_protection.ros.swarm import Children, RecorderNode, isolated_domain
+from target_protection.ros.swarm import Children, RecorderNode, isolated_graph
 
 _PLAYED = {topics.ODOM, topics.SENSING_TARGET_GROUND, topics.SENSING_INTRUDER, topics.SENSING_FRIENDLIES}
 _STAMP = struct.Struct("<iI")  # std_msgs/Header.stamp right after the 4-byte CDR (little-endian) header
@@ -184,56 +183,53 @@ def run_replay(bag_path: Path, out: Path, *, tick_timeout_s: float = 2.0, startu
     bag = _Bag(bag_path)
     if bag.custom.get(_CUSTOM + "format", FORMAT) != FORMAT:
         raise BagError(f"{bag_path}: custom_data format {bag.custom[_CUSTOM + 'format']!r} is not {FORMAT!r}")
-    domain = isolated_domain()
-    out.mkdir(parents=True, exist_ok=True)
-    params_file = _params_file(bag, out)
-    children = Children(out / "logs", domain)
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    record: dict[str, Any] = {"domain_id": domain, "source": str(bag_path), "mode": "ros-lockstep"}
-    try:
-        with BagRecorder(out / "bag", bag.defenders, bag.scenario, bag.seed, params=bag.params,
-                         overwrite=overwrite) as recorder_bag:
-            recorder = RecorderNode(recorder_bag, context=context)
-            player = PlayerNode(bag, context)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(recorder)
-            executor.add_node(player)
-            for ns in bag.defenders:
-                children.spawn_defender(ns, params_file)
-            record["pids"] = children.pids
-            deadline = time.monotonic() + startup_timeout_s
-            while not player.ready(bag.defenders):
-                executor.spin_once(timeout_sec=0.05)
-                children.check_running(bag.defenders)
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"Defender nodes not discovered after {startup_timeout_s} s")
-            for _ in range(20):  # discovery is seen before the endpoints match: let them match
-                executor.spin_once(timeout_sec=0.025)
-            started = time.monotonic()
-            ticks = late = 0
-            for time_ns, messages in bag.ticks():
-                player.play(time_ns, messages)
-                waiting = {bag.namespace[name]: _stamp_ns(data) for name, data in messages if bag.is_odometry[name]}
-                tick_deadline = time.monotonic() + tick_timeout_s
-                while any(player.commanded[ns] < stamp for ns, stamp in waiting.items()):
-                    executor.spin_once(timeout_sec=0.01)
-                    if time.monotonic() > tick_deadline:
-                        late += 1
-                        children.check_running(bag.defenders)
-                        break
-                ticks += 1
-                if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
-                    raise TimeoutError(f"replay not finished after {wall_timeout_s} s of wall time")
-            for _ in range(50):  # the last outputs in flight
-                executor.spin_once(timeout_sec=0.02)
-            record.update(ticks=ticks, late_ticks=late, messages=recorder.messages,
-                          wall_time_s=time.monotonic() - started)
-            executor.shutdown()
-            player.destroy_node()  # type: ignore[no-untyped-call]
-            recorder.destroy_node()  # type: ignore[no-untyped-call]
-    finally:
-        children.stop()
-        rclpy.try_shutdown(context=context)  # type: ignore[attr-defined]
-    record["exit_codes"] = children.exit_codes
-    return record
+    with isolated_graph() as (domain, context):
+        out.mkdir(parents=True, exist_ok=True)
+        params_file = _params_file(bag, out)
+        children = Children(out / "logs", domain)
+        record: dict[str, Any] = {"domain_id": domain, "source": str(bag_path), "mode": "ros-lockstep"}
+        try:
+            with BagRecorder(out / "bag", bag.defenders, bag.scenario, bag.seed, params=bag.params,
+                             overwrite=overwrite) as recorder_bag:
+                recorder = RecorderNode(recorder_bag, context=context)
+                player = PlayerNode(bag, context)
+                executor = SingleThreadedExecutor(context=context)
+                executor.add_node(recorder)
+                executor.add_node(player)
+                for ns in bag.defenders:
+                    children.spawn_defender(ns, params_file)
+                record["pids"] = children.pids
+                deadline = time.monotonic() + startup_timeout_s
+                while not player.ready(bag.defenders):
+                    executor.spin_once(timeout_sec=0.05)
+                    children.check_running(bag.defenders)
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"Defender nodes not discovered after {startup_timeout_s} s")
+                for _ in range(20):  # discovery is seen before the endpoints match: let them match
+                    executor.spin_once(timeout_sec=0.025)
+                started = time.monotonic()
+                ticks = late = 0
+                for time_ns, messages in bag.ticks():
+                    player.play(time_ns, messages)
+                    waiting = {bag.namespace[name]: _stamp_ns(data) for name, data in messages if bag.is_odometry[name]}
+                    tick_deadline = time.monotonic() + tick_timeout_s
+                    while any(player.commanded[ns] < stamp for ns, stamp in waiting.items()):
+                        executor.spin_once(timeout_sec=0.01)
+                        if time.monotonic() > tick_deadline:
+                            late += 1
+                            children.check_running(bag.defenders)
+                            break
+                    ticks += 1
+                    if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
+                        raise TimeoutError(f"replay not finished after {wall_timeout_s} s of wall time")
+                for _ in range(50):  # the last outputs in flight
+                    executor.spin_once(timeout_sec=0.02)
+                record.update(ticks=ticks, late_ticks=late, messages=recorder.messages,
+                              wall_time_s=time.monotonic() - started)
+                executor.shutdown()
+                player.destroy_node()  # type: ignore[no-untyped-call]
+                recorder.destroy_node()  # type: ignore[no-untyped-call]
+        finally:
+            children.stop()
+        record["exit_codes"] = children.exit_codes
+        return record

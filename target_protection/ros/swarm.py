@@ -21,14 +21,16 @@ time from ``/proc/<pid>/stat``), so process start-up (imports, DDS discovery) do
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import functools
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -125,9 +127,29 @@ class RecorderNode(Node):  # type: ignore[misc]
             self.removed.append((event.removeprefix("removed:"), float(document["t"])))
 
 
-def isolated_domain() -> int:
-    """A DDS domain id for this launcher's children (one per launcher process, 100-199)."""
-    return 100 + os.getpid() % 100
+@contextlib.contextmanager
+def isolated_graph() -> Iterator[tuple[int, Context]]:
+    """A DDS domain id for one launch and a private rclpy context in it, discovering on localhost only, as the
+    children do; the context is shut down at the end.
+
+    The id (100–199, above those people pick by hand) is reserved with a lock file held until the end, so that
+    launches running side by side (parallel replays) never share a domain and mix their traffic."""
+    for offset in range(100):
+        domain = 100 + (os.getpid() + offset) % 100
+        with (Path(tempfile.gettempdir()) / f"target_protection_domain_{domain}.lock").open("w") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the file closes
+            except BlockingIOError:
+                continue
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # rcl reads it at init
+            context = Context()
+            rclpy.init(context=context, domain_id=domain)
+            try:
+                yield domain, context
+            finally:
+                rclpy.try_shutdown(context=context)  # type: ignore[attr-defined]
+            return
+    raise RuntimeError("no free DDS domain id in 100-199 (100 launches running?)")
 
 
 class Children:
@@ -197,70 +219,67 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
     """Run the scenario as separate processes, recorded into ``out/bag`` (which must not exist unless
     ``overwrite``: a previous bag there is replaced); returns the launch record (PIDs, stats, outcome, and
     ``killed``: {Defender: {pid, sim_time_s: its loss time, killed_at_sim_s: /clock when killed}})."""
-    domain = isolated_domain()
-    out.mkdir(parents=True, exist_ok=True)
-    stats_file = out / "tick_stats.json"
-    stats_file.unlink(missing_ok=True)  # a run that fails before writing it must not report the last one's
-    children = Children(out / "logs", domain)
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    record: dict[str, Any] = {"domain_id": domain, "rate": rate, "killed": {}}
-    try:
-        with BagRecorder(out / "bag", scenario.defender_names, scenario.name, seed,
-                         params=scenario.defender, overwrite=overwrite) as bag:
-            recorder = RecorderNode(bag, context=context)
-            # The C++ events executor: the recorder takes every message of the run (5× less CPU than
-            # the Python executor, measured), leaving the cores to the Defenders and the emulator.
-            executor = EventsExecutor(context=context)
-            executor.add_node(recorder)
-            params_file = write_params_file(scenario.defender, out / "defender_params.yaml")
-            for name in scenario.defender_names:
-                children.spawn_defender(name, params_file)
-            children.spawn("emulator", [sys.executable, "-m", "target_protection.ros.emulator_node",
-                                        "--scenario", scenario_name, "--seed", str(seed), "--rate", str(rate),
-                                        "--stats", str(stats_file),
-                                        *[arg for item in overrides for arg in ("--param", item)]])
-            record["pids"] = children.pids
-            cpu = CpuMeter({**children.pids, "launcher": os.getpid()})
-            started = time.monotonic()
-            emulator = children.processes["emulator"]
-            running = list(scenario.defender_names)
-            checked = clock_started = 0.0
-            while recorder.outcome is None:
-                executor.spin_once(timeout_sec=0.1)
-                if time.monotonic() - checked < 0.1:
-                    continue  # the recorder's callbacks first; the children are checked at 10 Hz
-                checked = time.monotonic()
-                if emulator.poll() is not None:
-                    break
-                if not cpu.started and recorder.now_s > 0.0:
-                    cpu.start()
-                    clock_started = time.monotonic()
-                for name, t in recorder.removed:
-                    if name in running:
-                        running.remove(name)
-                        record["killed"][name] = {"pid": children.kill(name), "sim_time_s": t,
-                                                  "killed_at_sim_s": recorder.now_s}
-                children.check_running(running)
-                if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
-                    raise TimeoutError(f"no outcome after {wall_timeout_s} s of wall time")
-            record["cpu"] = cpu.stop() if cpu.started else None
-            # The rate the run really had: sim seconds per wall second from the first /clock on.
-            record["achieved_rate"] = recorder.now_s / (time.monotonic() - clock_started) if cpu.started else None
-            for _ in range(50):  # the last messages in flight
-                executor.spin_once(timeout_sec=0.02)
-            if recorder.outcome is None:
-                raise RuntimeError(f"the emulator exited (code {emulator.poll()}) without an outcome: see "
-                                   f"{children.logs / 'emulator.log'}")
-            record["outcome"] = recorder.outcome
-            record["messages"] = recorder.messages
-            record["wall_time_s"] = time.monotonic() - started
-            executor.shutdown()
-            recorder.destroy_node()  # type: ignore[no-untyped-call]
-    finally:
-        children.stop()
-        rclpy.try_shutdown(context=context)  # type: ignore[attr-defined]
-    record["exit_codes"] = children.exit_codes
-    if stats_file.exists():
-        record["tick_stats"] = json.loads(stats_file.read_text())
-    return record
+    with isolated_graph() as (domain, context):
+        out.mkdir(parents=True, exist_ok=True)
+        stats_file = out / "tick_stats.json"
+        stats_file.unlink(missing_ok=True)  # a run that fails before writing it must not report the last one's
+        children = Children(out / "logs", domain)
+        record: dict[str, Any] = {"domain_id": domain, "rate": rate, "killed": {}}
+        try:
+            with BagRecorder(out / "bag", scenario.defender_names, scenario.name, seed,
+                             params=scenario.defender, overwrite=overwrite) as bag:
+                recorder = RecorderNode(bag, context=context)
+                # The C++ events executor: the recorder takes every message of the run (5× less CPU than
+                # the Python executor, measured), leaving the cores to the Defenders and the emulator.
+                executor = EventsExecutor(context=context)
+                executor.add_node(recorder)
+                params_file = write_params_file(scenario.defender, out / "defender_params.yaml")
+                for name in scenario.defender_names:
+                    children.spawn_defender(name, params_file)
+                children.spawn("emulator", [sys.executable, "-m", "target_protection.ros.emulator_node",
+                                            "--scenario", scenario_name, "--seed", str(seed), "--rate", str(rate),
+                                            "--stats", str(stats_file),
+                                            *[arg for item in overrides for arg in ("--param", item)]])
+                record["pids"] = children.pids
+                cpu = CpuMeter({**children.pids, "launcher": os.getpid()})
+                started = time.monotonic()
+                emulator = children.processes["emulator"]
+                running = list(scenario.defender_names)
+                checked = clock_started = 0.0
+                while recorder.outcome is None:
+                    executor.spin_once(timeout_sec=0.1)
+                    if time.monotonic() - checked < 0.1:
+                        continue  # the recorder's callbacks first; the children are checked at 10 Hz
+                    checked = time.monotonic()
+                    if emulator.poll() is not None:
+                        break
+                    if not cpu.started and recorder.now_s > 0.0:
+                        cpu.start()
+                        clock_started = time.monotonic()
+                    for name, t in recorder.removed:
+                        if name in running:
+                            running.remove(name)
+                            record["killed"][name] = {"pid": children.kill(name), "sim_time_s": t,
+                                                      "killed_at_sim_s": recorder.now_s}
+                    children.check_running(running)
+                    if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
+                        raise TimeoutError(f"no outcome after {wall_timeout_s} s of wall time")
+                record["cpu"] = cpu.stop() if cpu.started else None
+                # The rate the run really had: sim seconds per wall second from the first /clock on.
+                record["achieved_rate"] = recorder.now_s / (time.monotonic() - clock_started) if cpu.started else None
+                for _ in range(50):  # the last messages in flight
+                    executor.spin_once(timeout_sec=0.02)
+                if recorder.outcome is None:
+                    raise RuntimeError(f"the emulator exited (code {emulator.poll()}) without an outcome: see "
+                                       f"{children.logs / 'emulator.log'}")
+                record["outcome"] = recorder.outcome
+                record["messages"] = recorder.messages
+                record["wall_time_s"] = time.monotonic() - started
+                executor.shutdown()
+                recorder.destroy_node()  # type: ignore[no-untyped-call]
+        finally:
+            children.stop()
+        record["exit_codes"] = children.exit_codes
+        if stats_file.exists():
+            record["tick_stats"] = json.loads(stats_file.read_text())
+        return record
