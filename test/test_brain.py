@@ -168,6 +168,35 @@ def test_bad_inputs_are_counted_not_used() -> None:
     np.testing.assert_allclose(brain.ground.estimate().position, [1.0, 0.0, -0.5], atol=1e-9)
 
 
+def test_a_scan_arriving_in_parts_gives_the_whole_scans_target_estimate() -> None:
+    """A node sees a scan's sensing topics in any order: a copy of a Defender fed each scan's Target 1 point
+    after the rest of it (same stamp) tracks Target 1 exactly as the Defender fed whole scans, counting each
+    late part; a third copy of a part already taken is refused as a duplicate."""
+    world = World(load_scenario("paper", {"duration_s": 8.0, "intruder.enabled": False}), 3)
+    brains = {name: DefenderBrain(world.scenario.defender) for name in world.defender_names}
+    split = DefenderBrain(world.scenario.defender)
+    compared = parts = 0
+    while world.t < 7.0:
+        ticked = step_brains(world, brains)
+        odometry, scans, _ = ticked["d1"]
+        split.on_odometry(odometry)
+        for scan in scans:
+            split.on_scan(SensorScan(scan.stamp, None, scan.intruder, scan.friendlies))
+            split.on_scan(SensorScan(scan.stamp, scan.target_ground, None, np.zeros((0, 3))))
+            split.on_scan(SensorScan(scan.stamp, scan.target_ground, None, np.zeros((0, 3))))
+            parts += scan.target_ground is not None
+        split.step(world.t)
+        whole = brains["d1"].ground
+        if whole.initialized:
+            np.testing.assert_array_equal(split.ground.estimate().position, whole.estimate().position)
+            np.testing.assert_array_equal(split.ground.estimate().covariance, whole.estimate().covariance)
+            compared += 1
+        world.step(commands(ticked))
+    assert compared > 600 and parts > 60
+    assert split.counters["scan_late_part"] == parts and split.counters["scan_duplicate_stamp"] == parts
+    assert split.phase is brains["d1"].phase is Phase.PHASE1
+
+
 def test_a_late_target2_scan_does_not_make_the_last_sighting_older() -> None:
     """Scans arrive out of capture order under latency jitter: the accepted late one is evidence, but the
     last sighting (the intruder-lost timeout, the yaw policy) stays the newest capture stamp."""

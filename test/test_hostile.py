@@ -86,8 +86,9 @@ ODOMETRY_FAULTS: dict[str, str | None] = {  # fault → the counter it must land
     "zero_rotation": "odometry_not_rotation", "sheared_rotation": "odometry_not_rotation",
     "back_in_time": None, "repeat_stamp": None, "far_future": None, "drop": None,
 }
-SCAN_FAULTS = ("nan_stamp", "inf_stamp", "future", "old", "repeat", "nan_ground", "inf_intruder", "huge_ground",
-               "huge_intruder", "nan_friendly", "huge_friendly", "no_ground", "no_friendlies", "drop", "huge_stamp")
+SCAN_FAULTS = ("nan_stamp", "inf_stamp", "future", "old", "repeat", "split", "nan_ground", "inf_intruder",
+               "huge_ground", "huge_intruder", "nan_friendly", "huge_friendly", "no_ground", "no_friendlies", "drop",
+               "huge_stamp")
 
 
 def _odometry_fault(odometry: Odometry, fault: str, last_stamp: float | None) -> Odometry | None:
@@ -133,6 +134,8 @@ def _scan_fault(scan: SensorScan, fault: str, last_odometry: float) -> list[Sens
         return []
     if fault == "repeat":
         return [scan, scan]
+    if fault == "split":  # its sensing topics raced: the Target 1 point arrives after the rest of the scan
+        return [SensorScan(stamp, None, intruder, friends), SensorScan(stamp, ground, None, np.zeros((0, 3)))]
     if fault in ("nan_stamp", "inf_stamp", "huge_stamp"):
         stamp = {"nan_stamp": math.nan, "inf_stamp": -math.inf, "huge_stamp": 1e300}[fault]
     elif fault == "future":
@@ -166,7 +169,7 @@ class Oracle:
         self.counts: dict[str, int] = {}
         self.accepted: list[float] = []  # accepted odometry stamps
         self.pending_jump: float | None = None
-        self.scan_stamps: set[float] = set()
+        self.scans_taken: dict[float, tuple[bool, bool]] = {}  # per scan stamp: (Target 1, Target 2 point taken)
 
     def add(self, reason: str, amount: int = 1) -> None:
         if amount:
@@ -209,17 +212,26 @@ class Oracle:
         if not any(last - HISTORY <= s <= t + 1e-9 for s in self.accepted):
             self.add("scan_too_old")
             return
-        if t in self.scan_stamps:
+        # A repeated stamp is a late part of that scan: only the target points not taken then count.
+        ground_taken, intruder_taken = self.scans_taken.get(t, (False, False))
+        ground = None if ground_taken else scan.target_ground
+        intruder = None if intruder_taken else scan.intruder
+        late_part = t in self.scans_taken
+        if late_part and ground is None and intruder is None:
             self.add("scan_duplicate_stamp")
             return
-        self.scan_stamps.add(t)
-        for name, point in (("target_ground", scan.target_ground), ("intruder", scan.intruder)):
+        if late_part:
+            self.add("scan_late_part")
+        self.scans_taken[t] = (ground_taken or ground is not None, intruder_taken or intruder is not None)
+        for name, point in (("target_ground", ground), ("intruder", intruder)):
             if point is None:
                 continue
             if not np.isfinite(point).all():
                 self.add(f"{name}_non_finite")
             elif np.abs(point).max() > BOUND:
                 self.add(f"{name}_out_of_range")
+        if late_part:
+            return
         finite = np.isfinite(scan.friendlies).all(axis=1)
         self.add("friendly_non_finite", int((~finite).sum()))
         self.add("friendly_out_of_range", int((finite & (np.abs(scan.friendlies) > BOUND).any(axis=1)).sum()))

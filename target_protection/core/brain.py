@@ -127,7 +127,8 @@ class DefenderBrain:
         self._last_step: float | None = None  # s: time of the last tick that computed a command
         self.last_ground_update: UpdateResult | None = None
         self._pending_jump: float | None = None  # stamp of an odometry sample refused as a time jump
-        self._scan_stamps: deque[float] = deque()  # capture stamps of the scans processed, in arrival order
+        # Per capture stamp of a scan processed (arrival order): whether its Target 1, Target 2 point was taken.
+        self._scans_taken: dict[float, tuple[bool, bool]] = {}
 
     # ------------------------------------------------------------------ inputs
     def on_odometry(self, odometry: Odometry) -> bool:
@@ -177,15 +178,30 @@ class DefenderBrain:
         return True
 
     def on_scan(self, scan: SensorScan) -> None:
-        """One relative scan (10 Hz), processed at its capture stamp."""
+        """One relative scan (10 Hz), processed at its capture stamp.
+
+        A scan whose stamp was processed before is a late part of that scan (its messages travel on separate
+        topics, which a node may see in any order): only the target points not taken then are processed
+        (counted ``scan_late_part``), since the gaps, the flocking and the mission had that scan already;
+        one with nothing new is refused (``scan_duplicate_stamp``: its information would count twice)."""
         self.last_ground_update = None
         pose = self._pose_at(scan.stamp)
         if pose is None:
             return
+        late_part = scan.stamp in self._scans_taken
+        ground_taken, intruder_taken = self._scans_taken.get(scan.stamp, (False, False))
+        ground_point = None if ground_taken else scan.target_ground
+        intruder_point = None if intruder_taken else scan.intruder
+        if late_part:
+            if ground_point is None and intruder_point is None:
+                self.counters.add("scan_duplicate_stamp")
+                return
+            self.counters.add("scan_late_part")
+        self._scans_taken[scan.stamp] = (ground_taken or ground_point is not None,
+                                         intruder_taken or intruder_point is not None)
         R, p = pose.rotation, pose.position
-        ground_rel = self._rotate_point(scan.target_ground, R, "target_ground")
-        intruder_rel = self._rotate_point(scan.intruder, R, "intruder")
-        friendlies_rel = self._rotate_friendlies(scan.friendlies, R)
+        ground_rel = self._rotate_point(ground_point, R, "target_ground")
+        intruder_rel = self._rotate_point(intruder_point, R, "intruder")
         N = R.dot(self._measurement_cov).dot(R.T)  # ndarray.dot: ~3× cheaper than @ on 3×3
 
         # A scan newer than the filters' last tick moves them forward to its stamp first; an older one
@@ -206,7 +222,10 @@ class DefenderBrain:
                 intruder_measured = measured
                 seen = self._last_intruder_seen  # a late scan must not make the last sighting older
                 self._last_intruder_seen = scan.stamp if seen is None else max(seen, scan.stamp)
+        if late_part:
+            return
 
+        friendlies_rel = self._rotate_friendlies(scan.friendlies, R)
         encircled = _ENCIRCLED.get(self.mission.phase)
         centre_rel = ground_rel if encircled == "ground" else intruder_rel if encircled == "intruder" else None
         if centre_rel is not None and len(friendlies_rel) == 0:
@@ -329,8 +348,7 @@ class DefenderBrain:
     # ------------------------------------------------------------------ internals
     def _pose_at(self, stamp: float) -> Odometry | None:
         """The odometry sample at or just before a scan's capture stamp; None (counted) for a stamp
-        that is not finite, ahead of the latest odometry, older than the odometry kept, or that of a
-        scan already processed (a repeated scan would count its information twice)."""
+        that is not finite, ahead of the latest odometry or older than the odometry kept."""
         if not math.isfinite(stamp):
             self.counters.add("scan_non_finite_stamp")
             return None
@@ -347,13 +365,9 @@ class DefenderBrain:
         else:
             self.counters.add("scan_too_old")
             return None
-        seen = self._scan_stamps
-        while seen and seen[0] < history[0].stamp:  # older scans are refused as too old anyway
-            seen.popleft()
-        if stamp in seen:
-            self.counters.add("scan_duplicate_stamp")
-            return None
-        seen.append(stamp)
+        taken = self._scans_taken
+        while taken and (oldest := next(iter(taken))) < history[0].stamp:  # refused as too old anyway
+            del taken[oldest]
         return sample
 
     def _rotate_point(self, point: Vector | None, R: Vector, name: str) -> Vector | None:
