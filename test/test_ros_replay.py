@@ -65,6 +65,9 @@ def test_ros_replay_agrees_with_the_headless_estimates(tmp_path: Path) -> None:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
 
+    # What each node refused or counted (its shutdown log line): a lost or late sensing message shows here.
+    counts = "; ".join(line for log in sorted((out / "logs").glob("*.log"))
+                       for line in log.read_text().splitlines() if "rejected inputs" in line)
     original, replayed = read_log(source), read_log(out / "bag")
     np.testing.assert_array_equal(original.t, replayed.t)
     grid = np.round(original.t * 1e9).astype(np.int64)
@@ -81,7 +84,7 @@ def test_ros_replay_agrees_with_the_headless_estimates(tmp_path: Path) -> None:
             both = np.isfinite(a[:, 0]) & np.isfinite(b[:, 0])
             assert both.sum() >= 0.9 * np.isfinite(a[:, 0]).sum() > 0, (ns, name)
             quiet = both & ~at_scan
-            np.testing.assert_allclose(b[quiet], a[quiet], rtol=0, atol=1e-9, err_msg=f"{ns} {name}")
+            np.testing.assert_allclose(b[quiet], a[quiet], rtol=0, atol=1e-9, err_msg=f"{ns} {name}; {counts}")
             error = np.linalg.norm(b[both, :3] - a[both, :3], axis=1)
             assert error.max() < tolerance, (ns, name, float(error.max()))
             compared += int(quiet.sum())
