@@ -251,21 +251,25 @@ def _check_covariances(brain: DefenderBrain) -> None:
         assert np.linalg.eigvalsh(G).min() >= -1e-9 * np.abs(G).max()  # one neighbour: rank-deficient
 
 
-@st.composite
-def _faults(draw: st.DrawFn) -> tuple[int, dict[int, str], dict[int, str]]:
-    blind_scans = draw(st.integers(0, 30))
-    ticks = st.integers(0, NOMINAL_TICKS - 1)
-    odometry = draw(st.dictionaries(ticks, st.sampled_from(sorted(ODOMETRY_FAULTS)), max_size=40))
-    scans = draw(st.dictionaries(ticks, st.sampled_from(SCAN_FAULTS), max_size=25))
-    return blind_scans, odometry, scans
+def _scans() -> list[SensorScan]:
+    return [scan for tick in _nominal() for scan in tick.scans]
 
 
-@pytest.mark.filterwarnings("error")  # no overflow or invalid-value warning from numpy either
-@SETTINGS
-@given(_faults())
-def test_hostile_streams_are_counted_and_keep_the_filters_sound(case: tuple[int, dict[int, str], dict[int, str]]
-                                                                ) -> None:
-    blind_scans, odometry_faults, scan_faults = case
+# Scan fault → the counter it must raise on a scan holding what it damages (None: none, it only removes input).
+SCAN_FAULT_COUNTERS: dict[str, str | None] = {
+    "nan_stamp": "scan_non_finite_stamp", "inf_stamp": "scan_non_finite_stamp", "huge_stamp": "scan_from_future",
+    "future": "scan_from_future", "old": "scan_too_old", "repeat": "scan_duplicate_stamp", "split": "scan_late_part",
+    "nan_ground": "target_ground_non_finite", "huge_ground": "target_ground_out_of_range",
+    "inf_intruder": "intruder_non_finite", "huge_intruder": "intruder_out_of_range",
+    "nan_friendly": "friendly_non_finite", "huge_friendly": "friendly_out_of_range",
+    "no_ground": None, "no_friendlies": None, "drop": None,
+}
+assert set(SCAN_FAULT_COUNTERS) == set(SCAN_FAULTS)
+
+
+def _run_stream(blind_scans: int, odometry_faults: Mapping[int, str], scan_faults: Mapping[int, str]) -> DefenderBrain:
+    """d1's nominal inputs with faults (odometry ones by tick, scan ones by the scan's index) into a brain, checked
+    against the oracle at every input and for sound filters at every tick."""
     brain = DefenderBrain(DefenderParams())
     oracle = Oracle()
     seen_scans = 0
@@ -278,9 +282,10 @@ def test_hostile_streams_are_counted_and_keep_the_filters_sound(case: tuple[int,
         for scan in tick.scans:
             if seen_scans < blind_scans:  # a Defender that starts without seeing Target 1
                 scan = SensorScan(scan.stamp, None, scan.intruder, scan.friendlies)
-            seen_scans += 1
             last_odometry = oracle.accepted[-1] if oracle.accepted else tick.t
-            for delivered in _scan_fault(scan, scan_faults[k], last_odometry) if k in scan_faults else [scan]:
+            scan_fault = scan_faults.get(seen_scans)
+            seen_scans += 1
+            for delivered in [scan] if scan_fault is None else _scan_fault(scan, scan_fault, last_odometry):
                 oracle.scan(delivered)
                 brain.on_scan(delivered)
                 _check_covariances(brain)
@@ -289,6 +294,37 @@ def test_hostile_streams_are_counted_and_keep_the_filters_sound(case: tuple[int,
             assert np.isfinite(command.position).all() and np.isfinite(command.velocity).all()
         _check_covariances(brain)
     assert brain.counters.counts == oracle.counts
+    return brain
+
+
+@st.composite
+def _faults(draw: st.DrawFn) -> tuple[int, dict[int, str], dict[int, str]]:
+    blind_scans = draw(st.integers(0, 30))
+    odometry = draw(st.dictionaries(st.integers(0, NOMINAL_TICKS - 1), st.sampled_from(sorted(ODOMETRY_FAULTS)),
+                                    max_size=40))
+    scans = draw(st.dictionaries(st.integers(0, len(_scans()) - 1), st.sampled_from(SCAN_FAULTS), max_size=25))
+    return blind_scans, odometry, scans
+
+
+@pytest.mark.filterwarnings("error")  # no overflow or invalid-value warning from numpy either
+@SETTINGS
+@given(_faults())
+def test_hostile_streams_are_counted_and_keep_the_filters_sound(case: tuple[int, dict[int, str], dict[int, str]]
+                                                                ) -> None:
+    _run_stream(*case)
+
+
+@pytest.mark.filterwarnings("error")
+@pytest.mark.parametrize("fault", SCAN_FAULTS)
+def test_each_scan_fault_lands_in_its_counter(fault: str) -> None:
+    """Every kind of scan fault, on the first scan after take-off that holds what it damages (both targets and a
+    friendly), raises its own counter (the oracle agrees on all of them) or, for one that only removes input,
+    none."""
+    index = next(i for i, scan in enumerate(_scans()) if i >= 20 and scan.target_ground is not None
+                 and scan.intruder is not None and len(scan.friendlies))
+    brain = _run_stream(0, {}, {index: fault})
+    expected = SCAN_FAULT_COUNTERS[fault]
+    assert brain.counters.counts == ({} if expected is None else {expected: 1})
 
 
 def test_a_defender_that_never_sees_target_1_holds_its_position() -> None:
