@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from target_protection.analysis.consistency import chi2_band, consistency_summary, scan_instant
+from target_protection.analysis.consistency import chi2_band, consistency_sample, consistency_summary, scan_instant
 from target_protection.analysis.metrics import (
     compute_metrics,
     count_collisions,
@@ -17,7 +17,10 @@ from target_protection.analysis.metrics import (
 )
 from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog, allocate, world_to_odom
 from target_protection.analysis.summary import flatten, format_run_summary, statistics
-from target_protection.core.types import Phase
+from target_protection.core.brain import DefenderBrain
+from target_protection.core.liekf import nees
+from target_protection.core.params import DefenderParams
+from target_protection.core.types import Odometry, Phase, SensorScan
 
 
 def circle_log(n: int = 3, samples: int = 200, radius: float = 0.5, offsets: list[float] | None = None) -> RunLog:
@@ -69,9 +72,33 @@ def test_perfect_estimates_give_zero_errors_and_exact_formation_metrics() -> Non
     assert phase1["formation_error_deg"] == pytest.approx(0.0, abs=1e-9)
     assert phase1["containment_fraction"] == 1.0
     assert phase1["min_defender_distance_m"] == pytest.approx(0.5 * math.sqrt(2))
-    assert phase1["radius_min_m"] == pytest.approx(0.5)
+    assert phase1["radius_min_m"] == pytest.approx(0.5) and phase1["radius_max_m"] == pytest.approx(0.5)
+    assert phase1["true_gap_min_deg"] == pytest.approx(90.0) and phase1["true_gap_max_deg"] == pytest.approx(90.0)
+    assert all(v == pytest.approx(90.0) for v in phase1["true_gap_mean_deg"].values())
+    assert phase1["ahead_fraction"] == 1.0
     assert phase1["duration_s"] == pytest.approx(2.0)
     assert metrics["phases"]["phase2"]["target_rmse_m"] == {"d1": None, "d2": None, "d3": None, "d4": None}
+
+
+def test_ahead_fraction_counts_samples_with_a_defender_ahead_of_target_1() -> None:
+    """Ahead: x > 0 in Target 1's body frame (heading 0.3 rad). Three Defenders within ±35° of straight behind it
+    (the ring turns by 0.4 rad over the 2 s) are never ahead; one of them moved to its front half is, always."""
+    behind = [0.3 + math.pi + math.radians(a) for a in (-12.0, 0.0, 12.0)]
+    assert compute_metrics(circle_log(offsets=behind))["phases"]["phase1"]["ahead_fraction"] == 0.0
+    one_ahead = [*behind[:2], 0.3 - 0.2]
+    assert compute_metrics(circle_log(offsets=one_ahead))["phases"]["phase1"]["ahead_fraction"] == 1.0
+
+
+def test_target_rmse_follows_each_defenders_frame_as_it_drifts() -> None:
+    """Truth is taken into each Defender's odom frame as that frame stands at each sample: with frames drifting
+    (yaw 0.5 rad/s, 0.3 m/s), estimates exact in the drifting frames score 0, one 2 cm off along its own x 0.02 m."""
+    log = circle_log()
+    log.odom_from_world[..., 3] += 0.5 * log.t[:, None]
+    log.odom_from_world[..., 0] += 0.3 * log.t[:, None]
+    log.est_ground[..., :3] = world_to_odom(log.odom_from_world, log.ground_position[:, None, :])
+    log.est_ground[:, 0, 0] += 0.02
+    rmse = compute_metrics(log)["phases"]["phase1"]["target_rmse_m"]
+    assert rmse["d1"] == pytest.approx(0.02) and rmse["d2"] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_target_rmse_uses_each_defenders_own_frame() -> None:
@@ -133,6 +160,13 @@ def test_return_transitions_track_target_one() -> None:
     mask = returning_mask(log)
     assert mask[100:150, 0].all() and not mask[150:, 0].any()
     assert not mask[:, 1].any()
+    # Scored against the target each one flies to: d1 (returning) Target 1, d2 (attacking) Target 2.
+    log.intruder_position[:] = (3.0, 1.0, 0.8)
+    log.est_intruder[..., :3] = world_to_odom(log.odom_from_world, log.intruder_position[:, None, :])
+    log.est_intruder[..., 1] += 0.05
+    log.est_ground[100:150, 0, 0] += 0.03
+    rmse = compute_metrics(log)["phases"]["transition"]["target_rmse_m"]
+    assert rmse["d1"] == pytest.approx(0.03) and rmse["d2"] == pytest.approx(0.05)
 
 
 def test_flatten_averages_per_defender_values() -> None:
@@ -159,7 +193,25 @@ def test_consistency_band_accepts_chi2_samples_and_rejects_scaled_ones() -> None
     good = consistency_summary(runs(1.0))
     assert good["nees_in_band_fraction"] > 0.9 and good["nis_in_band_fraction"] > 0.9
     bad = consistency_summary(runs(2.0))
-    assert bad["nees_in_band_fraction"] < 0.1
+    assert bad["nees_in_band_fraction"] < 0.1 and bad["nis_in_band_fraction"] < 0.1
+
+
+def test_consistency_sample_takes_the_truth_into_the_defenders_frame() -> None:
+    """NEES of a Defender's Target 1 estimate against a world truth: the truth goes into the Defender's odom frame
+    (tx, ty, tz, yaw ψ: position rotated by ψ and shifted, heading + ψ), so it equals the NEES against that truth
+    mapped by hand, and differs from one against the unmapped truth."""
+    brain = DefenderBrain(DefenderParams())
+    brain.on_odometry(Odometry(1.0, np.zeros(3), np.eye(3), np.zeros(3)))
+    brain.on_scan(SensorScan(1.0, np.array([0.8, -0.4, -0.5]), None, np.zeros((0, 3))))
+    frame = np.array([0.7, -1.2, 0.05, 0.9])
+    world, heading, yaw_rate, speed = np.array([0.3, 0.1, 0.45]), 0.4, 0.1, 0.05
+    c, s = math.cos(frame[3]), math.sin(frame[3])
+    x, y, z = c * world[0] - s * world[1] + frame[0], s * world[0] + c * world[1] + frame[1], world[2] + frame[2]
+    t, i, value, nis = consistency_sample(1.0, 2, brain, frame, world, heading, yaw_rate, speed)
+    expected = nees(brain.ground.estimate(), x, y, heading + frame[3], yaw_rate, speed, z)
+    assert (t, i) == (1.0, 2) and value == pytest.approx(expected, rel=1e-12) and math.isnan(nis)
+    unmapped = nees(brain.ground.estimate(), *world[:2], heading, yaw_rate, speed, world[2])
+    assert abs(value - unmapped) > 1.0
 
 
 @pytest.mark.parametrize("offset_ticks", range(10))
