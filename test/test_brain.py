@@ -197,6 +197,36 @@ def test_a_scan_arriving_in_parts_gives_the_whole_scans_target_estimate() -> Non
     assert split.phase is brains["d1"].phase is Phase.PHASE1
 
 
+def test_a_delayed_scan_is_placed_with_the_pose_at_its_capture_stamp() -> None:
+    """A copy of a moving Defender fed every scan 50 ms late (five odometry samples on) has, once it has them all,
+    the Target 1 estimate of the Defender fed them on time: each is rotated and shifted with the odometry at its
+    capture stamp, not the latest, and taken by the filter at that stamp."""
+    world = World(load_scenario("paper", {"duration_s": 8.0, "intruder.enabled": False}), 4)
+    brains = {name: DefenderBrain(world.scenario.defender) for name in world.defender_names}
+    late = DefenderBrain(world.scenario.defender)
+    queue: list[tuple[int, SensorScan]] = []
+    compared = k = 0
+    moved = 0.0
+    while world.t < 7.0:
+        ticked = step_brains(world, brains)
+        odometry, scans, _ = ticked["d1"]
+        late.on_odometry(odometry)
+        queue += [(k + 5, scan) for scan in scans]
+        for _, scan in [item for item in queue if item[0] == k]:
+            late.on_scan(scan)
+            moved = max(moved, float(np.linalg.norm(odometry.position - late._pose_at(scan.stamp).position)))
+        queue = [item for item in queue if item[0] > k]
+        late.step(world.t)
+        on_time = brains["d1"].ground
+        if on_time.initialized and not queue:  # both have taken the same scans
+            np.testing.assert_allclose(late.ground.estimate().position, on_time.estimate().position, rtol=0,
+                                       atol=1e-9)
+            compared += 1
+        world.step(commands(ticked))
+        k += 1
+    assert compared > 250 and moved > 0.02  # the Defender moved > 2 cm between capture and delivery
+
+
 def test_a_late_target2_scan_does_not_make_the_last_sighting_older() -> None:
     """Scans arrive out of capture order under latency jitter: the accepted late one is evidence, but the
     last sighting (the intruder-lost timeout, the yaw policy) stays the newest capture stamp."""
