@@ -263,7 +263,8 @@ def test_sweep_writes_one_folder_per_point_a_table_and_a_figure(tmp_path: Path) 
         efficiency = float(row["phase1_target_rmse_m"]) / float(row["phase1_pcrb_rmse_m"])
         assert float(row["phase1_pcrb_efficiency"]) == pytest.approx(efficiency, rel=0.05)
         assert row["phase2_target_rmse_m"] == ""  # no run reaches Phase 2 in 4 s
-        assert int(row["runs"]) == 1 and int(row["collisions_total"]) >= 0
+        assert int(row["runs"]) == 1 and int(row["collisions_total"]) == summary["metrics"]["collisions"]["max"] == 0
     # A larger σ costs accuracy, and raises the bound with it.
+    assert float(rows[2]["phase1_target_rmse_m"]) > float(rows[0]["phase1_target_rmse_m"])
     assert float(rows[2]["phase1_pcrb_rmse_m"]) > float(rows[0]["phase1_pcrb_rmse_m"])
     assert (tmp_path / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -147,6 +147,8 @@ def test_collisions_are_counted_as_events_outside_neutralization() -> None:
     assert count_collisions(log) == 2
     log.phase[100:110] = PHASE_CODE[Phase.NEUTRALIZATION]
     assert count_collisions(log) == 1
+    log.phase[50:60] = PHASE_CODE[Phase.DONE]  # the collapse held: no collision either
+    assert count_collisions(log) == 0
 
 
 def test_return_transitions_track_target_one() -> None:

@@ -361,6 +361,10 @@ def test_worlds_are_bit_reproducible_and_seed_dependent() -> None:
             for a, b in zip(scans[0][name], scans[1][name], strict=True):
                 assert a.stamp == b.stamp
                 np.testing.assert_array_equal(a.friendlies, b.friendlies)
+                for point_a, point_b in ((a.target_ground, b.target_ground), (a.intruder, b.intruder)):
+                    assert (point_a is None) == (point_b is None)
+                    if point_a is not None:
+                        np.testing.assert_array_equal(point_a, point_b)
         for w, commander in zip((first, second, other), commanders, strict=True):
             w.step(commander(w))
         for field in fields:
