@@ -126,6 +126,31 @@ def test_swarm_runs_one_process_per_defender_and_leaves_none(tmp_path: Path) -> 
     assert all(v is not None and v < 0.06 for v in metrics["phases"]["phase1"]["target_rmse_m"].values())
 
 
+def test_the_end_of_run_drain_waits_for_the_recorder_to_go_quiet() -> None:
+    """drain spins while messages still come in (a big swarm's last tick) and stops once none came for quiet_s;
+    a stream that never ends is cut at limit_s."""
+    from types import SimpleNamespace
+
+    from target_protection.ros.swarm import drain
+
+    def executor(recorder: SimpleNamespace, arriving: int) -> SimpleNamespace:
+        def spin_once(timeout_sec: float) -> None:
+            time.sleep(0.001)
+            if recorder.spins < arriving:
+                recorder.messages += 1
+            recorder.spins += 1
+        return SimpleNamespace(spin_once=spin_once)
+
+    recorder = SimpleNamespace(messages=0, spins=0)
+    started = time.monotonic()
+    drain(executor(recorder, 200), recorder, quiet_s=0.05, limit_s=5.0)  # type: ignore[arg-type]
+    assert recorder.messages == 200 and time.monotonic() - started < 2.0
+    endless = SimpleNamespace(messages=0, spins=0)
+    started = time.monotonic()
+    drain(executor(endless, 10**9), endless, quiet_s=0.05, limit_s=0.3)  # type: ignore[arg-type]
+    assert 0.3 <= time.monotonic() - started < 1.0
+
+
 def test_launches_side_by_side_get_their_own_domains() -> None:
     """isolated_graph reserves its domain id until the end: a second launch meanwhile (a parallel replay) gets
     another, and the id is free again afterwards; each context is localhost-only and shut down at the end."""

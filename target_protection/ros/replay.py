@@ -44,7 +44,7 @@ from target_protection.io import topics
 from target_protection.io.bag import FORMAT, BagError, BagRecorder, read_inputs
 from target_protection.io.messages import Messages, RclpyTypes
 from target_protection.io.params_file import write_params_file
-from target_protection.ros.swarm import Children, RecorderNode, isolated_graph
+from target_protection.ros.swarm import Children, RecorderNode, drain, isolated_graph
 
 _PLAYED = {topics.ODOM, topics.SENSING_TARGET_GROUND, topics.SENSING_INTRUDER, topics.SENSING_FRIENDLIES}
 _STAMP = struct.Struct("<iI")  # std_msgs/Header.stamp right after the 4-byte CDR (little-endian) header
@@ -222,8 +222,7 @@ def run_replay(bag_path: Path, out: Path, *, tick_timeout_s: float = 2.0, startu
                     ticks += 1
                     if wall_timeout_s is not None and time.monotonic() - started > wall_timeout_s:
                         raise TimeoutError(f"replay not finished after {wall_timeout_s} s of wall time")
-                for _ in range(50):  # the last outputs in flight
-                    executor.spin_once(timeout_sec=0.02)
+                drain(executor, recorder)
                 record.update(ticks=ticks, late_ticks=late, messages=recorder.messages,
                               wall_time_s=time.monotonic() - started)
                 executor.shutdown()

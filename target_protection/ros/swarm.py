@@ -36,6 +36,7 @@ from typing import Any
 
 import rclpy
 from rclpy.context import Context
+from rclpy.executors import Executor
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
 
@@ -125,6 +126,17 @@ class RecorderNode(Node):  # type: ignore[misc]
             self.outcome = str(document["outcome"])
         elif event.startswith("removed:"):
             self.removed.append((event.removeprefix("removed:"), float(document["t"])))
+
+
+def drain(executor: Executor, recorder: RecorderNode, quiet_s: float = 0.3, limit_s: float = 10.0) -> None:
+    """Spin until the recorder has taken no message for ``quiet_s`` (the last ones in flight: a large swarm's
+    final tick is many messages), at most ``limit_s`` of wall time."""
+    deadline = time.monotonic() + limit_s
+    count, quiet_since = recorder.messages, time.monotonic()
+    while time.monotonic() - quiet_since < quiet_s and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)
+        if recorder.messages != count:
+            count, quiet_since = recorder.messages, time.monotonic()
 
 
 @contextlib.contextmanager
@@ -267,8 +279,7 @@ def run_swarm(scenario_name: str, overrides: Sequence[str], scenario: Scenario, 
                 record["cpu"] = cpu.stop() if cpu.started else None
                 # The rate the run really had: sim seconds per wall second from the first /clock on.
                 record["achieved_rate"] = recorder.now_s / (time.monotonic() - clock_started) if cpu.started else None
-                for _ in range(50):  # the last messages in flight
-                    executor.spin_once(timeout_sec=0.02)
+                drain(executor, recorder)
                 if recorder.outcome is None:
                     raise RuntimeError(f"the emulator exited (code {emulator.poll()}) without an outcome: see "
                                        f"{children.logs / 'emulator.log'}")
