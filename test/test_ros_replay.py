@@ -1,18 +1,19 @@
 """ROS replay (``target-protection replay BAG --out DIR``): a headless run's bag played into fresh
 ``defender_node`` processes, lock-step, agrees with the run's own estimates.
 
-Ground truth: the estimates the headless run recorded. The nodes hand a scan to the brain at the
-next odometry (one tick after the headless runner, which processes it in the tick it arrives; the
-brain then processes it at its capture stamp), so:
+Ground truth: the estimates the headless run recorded. A node hands a scan to its brain at the odometry of
+the scan's tick when the scan's last message (friendlies) came before that odometry, as it normally does,
+else at the next odometry, one tick after the headless runner (the brain processes it at its capture stamp
+either way), so:
 
 * at every tick in which no scan arrived, the replayed estimates equal the recorded ones (1e-9);
 * in a tick in which a scan arrived, they differ by that one update at most: Target 1 position
   < 0.1 m, Target 2 position < 0.15 m (the largest single-scan corrections of this run, with
   margin: measured 0.067 m and 0.091 m);
-* the gap filter has no delayed-measurement handling (it takes a scan when it is handed over), so
-  the node's whole gap estimate runs one tick (10 ms) behind the headless one: replayed gaps at t
-  equal the recorded ones at t − 10 ms within 0.01 rad (measured 0.0054), and those at t within
-  0.25 rad (measured 0.16, right after a scan);
+* the gap estimates are within 0.25 rad of the recorded ones, and more than 90 % of them equal (1e-9):
+  the gap filter takes a scan when it is handed over, so only a scan handed over late moves them apart.
+  A node whose scan came apart under load (a target point after the rest: counted ``scan_late_part``)
+  measured that scan's gaps about its estimate, so for it only the tolerance holds;
 * an estimate starts at most one tick later, and the Phase 1 metrics agree to 2 mm.
 """
 
@@ -66,8 +67,9 @@ def test_ros_replay_agrees_with_the_headless_estimates(tmp_path: Path) -> None:
             os.kill(pid, 0)
 
     # What each node refused or counted (its shutdown log line): a lost or late sensing message shows here.
-    counts = "; ".join(line for log in sorted((out / "logs").glob("*.log"))
-                       for line in log.read_text().splitlines() if "rejected inputs" in line)
+    logged = {log.stem: next(line for line in log.read_text().splitlines() if "rejected inputs" in line)
+              for log in sorted((out / "logs").glob("*.log"))}
+    counts = "; ".join(logged.values())
     original, replayed = read_log(source), read_log(out / "bag")
     np.testing.assert_array_equal(original.t, replayed.t)
     grid = np.round(original.t * 1e9).astype(np.int64)
@@ -93,10 +95,12 @@ def test_ros_replay_agrees_with_the_headless_estimates(tmp_path: Path) -> None:
         assert both.sum() > 0.5 * len(grid)
         assert np.abs(b[both] - a[both]).max() < GAP_TOLERANCE
         # Scans are published before the odometry of their tick, so a Defender node normally steps with
-        # them exactly like the headless brain: most gap samples are equal, not merely close.
+        # them exactly like the headless brain: most gap samples are equal, not merely close. Unless one
+        # of its scans came apart (a target point after the rest, counted scan_late_part, seen under load):
+        # the gaps took that scan about the estimate, and stay within the tolerance above from then on.
         diff = np.abs(b[both] - a[both]).max(axis=1)
         exact = diff < 1e-9
-        assert exact.mean() > 0.9, (ns, float(exact.mean()))
+        assert "scan_late_part" in logged[ns] or exact.mean() > 0.9, (ns, float(exact.mean()), counts)
     assert compared > 3000
 
     expected, got = compute_metrics(original)["phases"]["phase1"], compute_metrics(replayed)["phases"]["phase1"]
