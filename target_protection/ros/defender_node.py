@@ -10,7 +10,9 @@ set-point at its stamp, since a lock-stepped emulator waits for one per sample).
 the brain every complete buffered scan: the three sensing topics of a scan share its capture stamp
 and may arrive in any order; the emulator publishes ``sensing/friendlies`` last (and for every
 scan), so a scan is complete when its friendlies message is in, or at the latest when newer
-odometry arrives (the brain processes it at its capture stamp either way). A scan stamped more than
+odometry arrives (the brain processes it at its capture stamp either way). A target point that comes after
+its scan was handed over (the topics raced) goes to the brain at the next odometry as a late part, which it
+adds at that stamp. A scan stamped more than
 :data:`~target_protection.core.brain.MAX_ODOMETRY_GAP_S` ahead of the odometry is handed over at once, and
 refused by the brain as from the future. No wall-clock timer drives any logic. The brain's counts of
 refused inputs are logged at shutdown.
