@@ -17,6 +17,7 @@ from stepping import commands, step_brains
 import target_protection.core as core
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.params import DefenderParams
+from target_protection.core.phase_gaps import gap_centre, measure_gaps
 from target_protection.core.types import Command, Odometry, Phase, SensorScan
 from target_protection.sim.scenario import load_scenario
 from target_protection.sim.world import World
@@ -321,7 +322,19 @@ def test_a_scan_without_the_centre_point_still_measures_the_gaps_about_the_estim
     assert brain.phase is Phase.PHASE1 and brain.gap_filter.initialized and len(scan.friendlies) == 2
     blind = copy.deepcopy(brain)
     before = brain.gap_filter.state()
+    # The expected update: the gaps about Target 1's estimate predicted to the scan's stamp, less the own position.
+    expected = copy.deepcopy(brain)
+    expected.ground.predict(scan.stamp)
+    pose = expected._odometry[-1]
+    params = expected.params.phase_filter
+    centre, centre_std = gap_centre(expected.ground.mean().position - pose.position,
+                                    expected.ground.mean().position - pose.position, params, refused=True)
+    gaps = measure_gaps(centre, scan.friendlies @ pose.rotation.T, params.measurement_std, params.min_radius,
+                        params.radial_band, centre_std)
+    assert gaps is not None
+    expected.gap_filter.update(gaps)
     brain.on_scan(replace(scan, target_ground=None))
     assert brain.gap_filter.state() != before and brain.gap_filter.counters.counts == blind.gap_filter.counters.counts
+    np.testing.assert_array_equal(brain.gap_filter.state(), expected.gap_filter.state())
     blind.on_scan(replace(scan, target_ground=None, friendlies=np.zeros((0, 3))))
     assert blind.gap_filter.state() == before
