@@ -670,6 +670,11 @@ def test_read_log_aligns_streams_by_stamp_with_a_staleness_limit(tmp_path: Path)
             bag.write_content("/a1/estimate/target_ground", msgs.estimate_content(estimate),
                               wall + msgs.to_nanoseconds(t))
         bag.write("/a1/mission/phase", bag.messages.phase(Phase.PHASE1), wall + msgs.to_nanoseconds(0.3) + 5_000_000)
+        # A change received 30 ms late: it holds from the time its transition carries.
+        late = wall + msgs.to_nanoseconds(0.7) + 30_000_000
+        bag.write("/a1/mission/phase", bag.messages.phase(Phase.TRANSITION), late)
+        bag.write("/a1/mission/transition", bag.messages.transition(
+            Transition(0.7, Phase.PHASE1, Phase.TRANSITION, "attack:intruder_detected")), late)
         bag.write("/truth/events", bag.messages.string(json.dumps({"event": "removed:a2", "t": 0.5})),
                   wall + msgs.to_nanoseconds(0.5))
     log = read_log(path, max_age_s=0.05)
@@ -683,7 +688,10 @@ def test_read_log_aligns_streams_by_stamp_with_a_staleness_limit(tmp_path: Path)
             assert np.isnan(log.est_ground[k, 0]).all()
     assert np.isnan(log.est_ground[:, 1]).all()
     early = log.t < 0.305  # received 5 ms late, less the truth's median transport delay (0–2 ms)
-    assert (log.phase[early, 0] == ABSENT).all() and (log.phase[~early, 0] == PHASE_CODE[Phase.PHASE1]).all()
+    changed = log.t >= 0.7 - 1e-9
+    assert (log.phase[early, 0] == ABSENT).all()
+    assert (log.phase[~early & ~changed, 0] == PHASE_CODE[Phase.PHASE1]).all()
+    assert (log.phase[changed, 0] == PHASE_CODE[Phase.TRANSITION]).all() and changed.sum() == 30
     assert (log.phase[:, 1] == ABSENT).all()  # no phase ever published
     removed = log.t >= 0.5
     assert np.isfinite(log.defender_position[~removed, 1]).all() and np.isnan(log.defender_position[removed, 1]).all()

@@ -1149,18 +1149,26 @@ def _estimate_rows(columns: Columns) -> FloatArray:
                             columns["twist.twist.angular.z"], columns["twist.twist.linear.x"]))
 
 
-def _phases(bag: _Bag, ns: str, grid: IntArray, clock_offset: int) -> NDArray[np.int8]:
-    """A Defender's phase code at each grid time. std_msgs/String has no stamp: a phase holds from
-    the time it was received, taken to the stamps' clock by ``clock_offset`` (receive − stamp, ns)."""
+def _phases(bag: _Bag, ns: str, grid: IntArray, clock_offset: int,
+            transitions: list[dict[str, Any]]) -> NDArray[np.int8]:
+    """A Defender's phase code at each grid time. std_msgs/String has no stamp: its first phase holds from
+    the time it was received, taken to the stamps' clock by ``clock_offset`` (receive − stamp, ns); every
+    change after it from the exact time its ``mission/transition`` carries (its receive time, which lags by
+    the recorder's delay, if the bag has no transitions of this Defender)."""
     messages = bag.objects(tp.MISSION_PHASE, ns)
     stream = bag.stream(tp.MISSION_PHASE, ns)
     if not messages or stream is None:
         return np.full(len(grid), ABSENT, dtype=np.int8)
     try:
-        codes = np.array([PHASE_CODE[to_phase(m)] for m in messages], dtype=np.int8)
+        codes = [PHASE_CODE[to_phase(m)] for m in messages]
     except ValueError as error:
         raise BagError(f"{bag.path}: {tp.topic_name(tp.MISSION_PHASE, ns)}: {error}") from None
-    return _aligned(grid, np.asarray(stream.received, dtype=np.int64) - clock_offset, codes, None, ABSENT)
+    times = [int(received) - clock_offset for received in stream.received]
+    own = [row for row in transitions if row["defender"] == ns]
+    if own:
+        times = times[:1] + [to_nanoseconds(row["t"]) for row in own]
+        codes = codes[:1] + [PHASE_CODE[Phase(row["to"])] for row in own]
+    return _aligned(grid, np.asarray(times, dtype=np.int64), np.asarray(codes, dtype=np.int8), None, ABSENT)
 
 
 def _transitions(bag: _Bag) -> list[dict[str, Any]]:
@@ -1182,9 +1190,10 @@ def read_log(path: str | Path, *, max_age_s: float = 0.1) -> RunLog:
     """The :class:`RunLog` of a bag with our topics, on the grid of ``/truth/target_ground`` stamps.
 
     Estimates and gaps are the Defenders' own messages (latest at or before each sample, at most
-    ``max_age_s`` old); phases the latest ``mission/phase`` received (the receive clock is mapped to
+    ``max_age_s`` old); phases the first ``mission/phase`` received (the receive clock is mapped to
     the stamps' by the median receive − stamp offset of the truth, 0 for our bags; a ``ros2 bag
-    record`` without sim time receives on the wall clock); transitions, events and the outcome from
+    record`` without sim time receives on the wall clock), then each change at its transition's time
+    (:func:`_phases`); transitions, events and the outcome from
     their topics; the fix stamps from the sensing topics' header stamps. Not in a bag, so left empty:
     the commanded radius (NaN), filter consistency (NIS needs the filter's innovation), rejected-input
     counters, wall time.
@@ -1203,8 +1212,10 @@ def read_log(path: str | Path, *, max_age_s: float = 0.1) -> RunLog:
         if gaps is not None:
             stamps, c = gaps
             log.gaps[:, i] = _aligned(grid, stamps, np.column_stack((c["vector.x"], c["vector.y"])), max_age_ns, np.nan)
-        log.phase[:, i] = np.where(truth.present[:, i], _phases(bag, ns, grid, truth.clock_offset), ABSENT)
     log.transitions = _transitions(bag)
+    for i, ns in enumerate(bag.defenders):
+        phases = _phases(bag, ns, grid, truth.clock_offset, log.transitions)
+        log.phase[:, i] = np.where(truth.present[:, i], phases, ABSENT)
     return log
 
 
