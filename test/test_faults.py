@@ -405,9 +405,10 @@ def test_degraded_scenario_loads_and_runs(name: str) -> None:
     assert isinstance(scenario, Scenario) and scenario.name == name
     metrics = compute_metrics(run(scenario, 5).log)
     assert metrics["outcome"] == "timeout" and metrics["sim_time_s"] == pytest.approx(6.0, abs=0.02)
-    if name != "fov":  # with a fixed heading and a 120° field of view some never settle (see the report)
-        rmse = metrics["phases"]["phase1"]["target_rmse_m"]
-        assert all(v is not None and v < 0.1 for v in rmse.values())
+    # Better than a raw fix (σ√3 = 0.035 m) already in the first seconds, take-off included (measured on seed 5:
+    # 0.021–0.026 m in each of the five).
+    rmse = metrics["phases"]["phase1"]["target_rmse_m"]
+    assert all(v is not None and v < 0.035 for v in rmse.values()), rmse
 
 
 _NODE_STAND_IN = "from target_protection.ros.process import die_with_launcher; die_with_launcher(); " \
