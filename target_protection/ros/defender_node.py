@@ -64,10 +64,10 @@ class DefenderNode(Node):  # type: ignore[misc]
         super().__init__("defender", namespace=topics.check_namespace(name), context=context,
                          parameter_overrides=list(parameter_overrides or []))
         self.defender = name
-        self._keys = frozenset(flatten_dataclass(DefenderParams()))  # the brain's parameters (not rclpy's own)
-        self._declare_parameters()
-        self.brain = DefenderBrain(self._parameters_from_ros({}))
         defaults = flatten_dataclass(DefenderParams())
+        self._keys = frozenset(defaults)  # the brain's parameters (not rclpy's own)
+        self._declare_parameters(defaults)
+        self.brain = DefenderBrain(self._parameters_from_ros({}))
         changed = {k: v for k, v in flatten_dataclass(self.brain.params).items() if v != defaults[k]}
         self.get_logger().info("parameters differing from the defaults: "
                                + (", ".join(f"{k}={v}" for k, v in changed.items()) or "none"))
@@ -91,8 +91,8 @@ class DefenderNode(Node):  # type: ignore[misc]
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     # ---------------------------------------------------------------- parameters
-    def _declare_parameters(self) -> None:
-        for key, value in flatten_dataclass(DefenderParams()).items():
+    def _declare_parameters(self, defaults: dict[str, Any]) -> None:
+        for key, value in defaults.items():
             read_only = key.split(".")[0] not in RUNTIME_SECTIONS
             descriptor = ParameterDescriptor(description=f"DefenderParams.{key} (SI units; see core/params.py)",
                                              read_only=read_only)
