@@ -147,10 +147,11 @@ class PlayerNode(Node):  # type: ignore[misc]
         self._clock_output = self.create_publisher(types.get(topics.CLOCK), topics.CLOCK_TOPIC.name,
                                             topics.rclpy_qos(topics.CLOCK_TOPIC.qos))
         self.commanded: dict[str, int] = dict.fromkeys(bag.defenders, -1)  # latest cmd/position stamp (ns)
-        for ns in bag.defenders:
-            self.create_subscription(types.get(topics.CMD_POSITION.type_name),
-                                     topics.topic_name(topics.CMD_POSITION, ns),
-                                     functools.partial(self._on_command, ns), topics.rclpy_qos(topics.CMD_POSITION.qos))
+        self._commands = [self.create_subscription(types.get(topics.CMD_POSITION.type_name),
+                                                   topics.topic_name(topics.CMD_POSITION, ns),
+                                                   functools.partial(self._on_command, ns),
+                                                   topics.rclpy_qos(topics.CMD_POSITION.qos))
+                          for ns in bag.defenders]
 
     def _on_command(self, ns: str, message: Any) -> None:
         self.commanded[ns] = max(self.commanded[ns], msgconv.to_nanoseconds(msgconv.stamp_of(message)))
@@ -161,9 +162,13 @@ class PlayerNode(Node):  # type: ignore[misc]
             self._outputs[name].publish(data)
 
     def ready(self, defenders: list[str]) -> bool:
-        """Every Defender subscribes to all its inputs and publishes commands (graph discovered)."""
-        return all(self.count_subscribers(topics.topic_name(t, ns)) > 0 for ns in defenders for t in _PLAYED) and all(
-            self.count_publishers(topics.topic_name(topics.CMD_POSITION, ns)) > 0 for ns in defenders)
+        """Every played input of every Defender matched to its subscription (and to this process's recorder's:
+        two readers), and every ``cmd/position`` subscription to its Defender's publisher: from now on nothing
+        is lost to discovery (graph discovery alone comes before the endpoints match)."""
+        inputs = (self._outputs[name] for ns in defenders for t in _PLAYED
+                  if (name := topics.topic_name(t, ns)) in self._outputs)
+        return all(output.get_subscription_count() >= 2 for output in inputs) and all(
+            command.get_publisher_count() > 0 for command in self._commands)
 
 
 def _params_file(bag: _Bag, out: Path) -> Path | None:
@@ -205,8 +210,6 @@ def run_replay(bag_path: Path, out: Path, *, tick_timeout_s: float = 2.0, startu
                     children.check_running(bag.defenders)
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"Defender nodes not discovered after {startup_timeout_s} s")
-                for _ in range(20):  # discovery is seen before the endpoints match: let them match
-                    executor.spin_once(timeout_sec=0.025)
                 started = time.monotonic()
                 ticks = late = 0
                 for time_ns, messages in bag.ticks():
