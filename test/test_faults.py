@@ -386,6 +386,25 @@ def test_defender_node_hands_far_future_scans_to_the_brain_to_refuse(recording_n
     assert node._pending == {} and node.brain.ground.initialized
 
 
+def test_defender_node_takes_a_target_point_that_arrives_after_its_scan(recording_node: _RecordingNode) -> None:
+    """Topics race: a scan's friendlies and its tick's odometry come first, so the node hands the scan over without
+    its Target 1 point; the point, arriving after, goes to the brain at the next odometry and is taken at its
+    capture stamp (scan_late_part), not refused as a repeated scan."""
+    from target_protection.core.types import SensorScan
+
+    r = recording_node
+    node = r.node
+    ground, _, friendlies = r.messages.scan(SensorScan(1.0, np.array([0.5, 0.0, -0.3]), None, np.zeros((0, 3))),
+                                            "d1/base_link")
+    node._on_sensing("sensing/friendlies", friendlies)
+    r.odometry(1.0)  # the scan is complete as far as the node can tell: handed over without the point
+    assert not node.brain.ground.initialized
+    node._on_sensing("sensing/target_ground", ground)
+    r.odometry(1.01)
+    assert node.brain.ground.initialized and node.brain.ground.mean().stamp == pytest.approx(1.01)
+    assert node.brain.counters["scan_late_part"] == 1 and node.brain.counters["scan_duplicate_stamp"] == 0
+
+
 def test_defender_node_accepts_rclpys_own_parameters(recording_node: _RecordingNode) -> None:
     """use_sim_time (and any parameter that is not the brain's) is rclpy's business: the brain does not refuse it."""
     from rclpy.parameter import Parameter
