@@ -188,8 +188,9 @@ class DefenderBrain:
         pose = self._pose_at(scan.stamp)
         if pose is None:
             return
-        late_part = scan.stamp in self._scans_taken
-        ground_taken, intruder_taken = self._scans_taken.get(scan.stamp, (False, False))
+        taken = self._scans_taken.get(scan.stamp)
+        late_part = taken is not None
+        ground_taken, intruder_taken = taken or (False, False)
         ground_point = None if ground_taken else scan.target_ground
         intruder_point = None if intruder_taken else scan.intruder
         if late_part:

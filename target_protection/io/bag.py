@@ -1203,6 +1203,7 @@ def read_log(path: str | Path, *, max_age_s: float = 0.1) -> RunLog:
     truth = _truth(bag, max_age_ns)
     log = _new_log(bag, truth)
     grid = truth.grid
+    log.transitions = _transitions(bag)  # first: the phases change at their times
     for i, ns in enumerate(bag.defenders):
         for topic, target in ((tp.ESTIMATE_TARGET_GROUND, log.est_ground), (tp.ESTIMATE_INTRUDER, log.est_intruder)):
             found = bag.columns(topic, ns)
@@ -1212,8 +1213,6 @@ def read_log(path: str | Path, *, max_age_s: float = 0.1) -> RunLog:
         if gaps is not None:
             stamps, c = gaps
             log.gaps[:, i] = _aligned(grid, stamps, np.column_stack((c["vector.x"], c["vector.y"])), max_age_ns, np.nan)
-    log.transitions = _transitions(bag)
-    for i, ns in enumerate(bag.defenders):
         phases = _phases(bag, ns, grid, truth.clock_offset, log.transitions)
         log.phase[:, i] = np.where(truth.present[:, i], phases, ABSENT)
     return log
