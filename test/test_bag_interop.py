@@ -7,7 +7,6 @@ the truth positions, rclpy's C typesupport (``topic_type_hash`` of the live publ
 
 from __future__ import annotations
 
-import os
 import time
 from collections import defaultdict
 from collections.abc import Iterator
@@ -119,20 +118,12 @@ def test_mcap_reader_counts_and_fields_agree_with_rosbags(recorded: tuple[RunRes
 
 # ---------------------------------------------------------------------------------------------- live graph
 
-def _domain() -> int:
-    return 1 + (os.getpid() * 13 + int(time.time()) + 50) % 100
-
-
 @pytest.fixture
 def ros_context() -> Iterator[Any]:
-    import rclpy
-    from rclpy.context import Context
+    from target_protection.ros.swarm import isolated_graph
 
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=_domain())
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+    with isolated_graph() as (_, ctx):
+        yield ctx
 
 
 def test_bag_type_hashes_equal_the_live_publishers(recorded: tuple[RunResult, Path], ros_context: Any) -> None:

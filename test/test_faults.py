@@ -329,20 +329,13 @@ class _RecordingNode:
 
 @pytest.fixture
 def recording_node() -> Iterator[_RecordingNode]:
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    import rclpy
-    from rclpy.context import Context
-
     from target_protection.ros.defender_node import DefenderNode
+    from target_protection.ros.swarm import isolated_graph
 
-    context = Context()
-    rclpy.init(context=context, domain_id=1 + os.getpid() % 100)  # no discovery needed: direct calls
-    try:
+    with isolated_graph() as (_, context):  # direct calls need no discovery, but the node's topics must not leak
         node = DefenderNode("d1", context=context)
         yield _RecordingNode(node)
         node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
 
 
 def test_defender_node_republishes_the_last_command_at_a_refused_odometry_stamp(recording_node: _RecordingNode) -> None:

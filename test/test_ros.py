@@ -12,7 +12,6 @@ import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
-import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
@@ -22,6 +21,7 @@ from target_protection.analysis.runlog import world_to_odom
 from target_protection.io.bag import read_log
 from target_protection.ros.defender_node import DefenderNode
 from target_protection.ros.emulator_node import EmulatorNode, spin_until_finished
+from target_protection.ros.swarm import isolated_graph
 from target_protection.sim.scenario import load_scenario, parse_overrides
 
 # A quick attack: Target 2 starts 4.2 m out at t = 6 s (the yellow zone is 3.5 m).
@@ -30,16 +30,10 @@ SEED = 1003
 ALLOWED_OUTSIDE = {"/clock", "/parameter_events"}
 
 
-def _domain() -> int:
-    return 1 + (os.getpid() * 7 + int(time.time())) % 100
-
-
 @pytest.fixture
 def context() -> Iterator[Context]:
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=_domain())
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+    with isolated_graph() as (_, ctx):
+        yield ctx
 
 
 def _graph(context: Context) -> tuple[EmulatorNode, list[DefenderNode], SingleThreadedExecutor]:
@@ -154,16 +148,23 @@ def test_the_end_of_run_drain_waits_for_the_recorder_to_go_quiet() -> None:
 def test_launches_side_by_side_get_their_own_domains() -> None:
     """isolated_graph reserves its domain id until the end: a second launch meanwhile (a parallel replay) gets
     another, and the id is free again afterwards; each context is localhost-only and shut down at the end."""
-    from target_protection.ros.swarm import isolated_graph
-
     with isolated_graph() as (first, context):
-        assert context.ok() and 100 <= first < 200
+        assert context.ok() and 1 <= first <= 100  # ROS's safe range: DDS ports below Linux's ephemeral ones
         assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
         with isolated_graph() as (second, _):
             assert second != first
     assert not context.ok()
     with isolated_graph() as (again, _):
         assert again == first
+
+
+def test_an_os_error_inside_a_launch_is_raised_as_itself() -> None:
+    """domain_coordinator takes an OSError at its yield for a port already taken and tries the next id (a
+    RuntimeError "generator didn't stop after throw()"); a launch's own OSError (a full disk, a bag path) must
+    reach the caller as it is."""
+    with pytest.raises(FileNotFoundError, match="no bag here"), isolated_graph() as (_, context):
+        assert context.ok()
+        raise FileNotFoundError("no bag here")
 
 
 def test_swarm_fails_when_the_emulator_dies_without_an_outcome(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -208,9 +209,10 @@ def test_params_file_matches_the_defaults(context: Context) -> None:
     bad = dict(document, encirclement={**document["encirclement"], "k_omega": 0.5})
     path = Path(os.environ.get("TMPDIR", "/tmp")) / f"bad-defender-{os.getpid()}.yaml"
     path.write_text(yaml.safe_dump({"/**": {"ros__parameters": bad}}))
-    result = subprocess.run([sys.executable, "-m", "target_protection.ros.defender_node", "--name", "d1",
-                             "--ros-args", "--params-file", str(path)], capture_output=True, text=True, timeout=60,
-                            env={**os.environ, "ROS_DOMAIN_ID": str(_domain())})
+    with isolated_graph() as (domain, _):
+        result = subprocess.run([sys.executable, "-m", "target_protection.ros.defender_node", "--name", "d1",
+                                 "--ros-args", "--params-file", str(path)], capture_output=True, text=True,
+                                timeout=60, env={**os.environ, "ROS_DOMAIN_ID": str(domain)})
     path.unlink()
     assert result.returncode == 2
     assert "encirclement.k_omega" in result.stderr

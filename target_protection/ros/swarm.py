@@ -21,19 +21,18 @@ time from ``/proc/<pid>/stat``), so process start-up (imports, DDS discovery) do
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import functools
 import json
 import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import domain_coordinator
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor
@@ -144,24 +143,23 @@ def isolated_graph() -> Iterator[tuple[int, Context]]:
     """A DDS domain id for one launch and a private rclpy context in it, discovering on localhost only, as the
     children do; the context is shut down at the end.
 
-    The id (100–199, above those people pick by hand) is reserved with a lock file held until the end, so that
-    launches running side by side (parallel replays) never share a domain and mix their traffic."""
-    for offset in range(100):
-        domain = 100 + (os.getpid() + offset) % 100
-        with (Path(tempfile.gettempdir()) / f"target_protection_domain_{domain}.lock").open("w") as lock:
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the file closes
-            except BlockingIOError:
-                continue
-            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # rcl reads it at init
-            context = Context()
-            rclpy.init(context=context, domain_id=domain)
-            try:
-                yield domain, context
-            finally:
-                rclpy.try_shutdown(context=context)  # type: ignore[attr-defined]
-            return
-    raise RuntimeError("no free DDS domain id in 100-199 (100 launches running?)")
+    The id comes from ROS's own ``domain_coordinator`` (the one launch_testing uses): 1–100, within the range
+    whose DDS ports stay clear of Linux's ephemeral ports, reserved until the end by a socket bound to a port
+    of its own, so that launches and tests running side by side (parallel replays) never share a domain and mix
+    their traffic."""
+    error: OSError | None = None
+    with domain_coordinator.domain_id() as domain:
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # rcl reads it at init
+        context = Context()
+        rclpy.init(context=context, domain_id=domain)
+        try:
+            yield domain, context
+        except OSError as raised:  # domain_id() would take it for a taken port and try the next id
+            error = raised
+        finally:
+            rclpy.try_shutdown(context=context)  # type: ignore[attr-defined]
+    if error is not None:
+        raise error
 
 
 class Children:
