@@ -198,6 +198,30 @@ def test_a_scan_arriving_in_parts_gives_the_whole_scans_target_estimate() -> Non
     assert split.phase is brains["d1"].phase is Phase.PHASE1
 
 
+def test_a_late_target_2_point_still_counts_for_detection() -> None:
+    """A copy of a Defender fed each scan's Target 2 point after the rest of that scan detects the attack at the
+    same scan as the Defender fed whole scans (the late point is detection evidence; a brain that took it into
+    the Target 2 filter only never left PHASE1)."""
+    quick = {"duration_s": 30.0, "intruder.attack_start_s": 6.0, "intruder.start_distance_m": 4.2}
+    world = World(load_scenario("paper", quick), 1003)
+    brains = {name: DefenderBrain(world.scenario.defender) for name in world.defender_names}
+    split = DefenderBrain(world.scenario.defender)
+    while world.t < 20.0 and brains["d1"].phase is not Phase.TRANSITION:
+        ticked = step_brains(world, brains)
+        odometry, scans, _ = ticked["d1"]
+        split.on_odometry(odometry)
+        for scan in scans:
+            split.on_scan(SensorScan(scan.stamp, scan.target_ground, None, scan.friendlies))
+            if scan.intruder is not None:
+                split.on_scan(SensorScan(scan.stamp, None, scan.intruder, np.zeros((0, 3))))
+        split.step(world.t)
+        world.step(commands(ticked))
+    detected = [(t.t, t.cause) for t in brains["d1"].mission.transitions if t.to_phase is Phase.TRANSITION]
+    assert detected and detected[0][0] > 6.0
+    assert [(t.t, t.cause) for t in split.mission.transitions if t.to_phase is Phase.TRANSITION] == detected
+    assert split.counters["scan_late_part"] > 3
+
+
 def test_a_delayed_scan_is_placed_with_the_pose_at_its_capture_stamp() -> None:
     """A copy of a moving Defender fed every scan 50 ms late (five odometry samples on) has, once it has them all,
     the Target 1 estimate of the Defender fed them on time: each is rotated and shifted with the odometry at its

@@ -182,8 +182,9 @@ class DefenderBrain:
 
         A scan whose stamp was processed before is a late part of that scan (its messages travel on separate
         topics, which a node may see in any order): only the target points not taken then are processed
-        (counted ``scan_late_part``), since the gaps, the flocking and the mission had that scan already;
-        one with nothing new is refused (``scan_duplicate_stamp``: its information would count twice)."""
+        (counted ``scan_late_part``), since the gaps, the flocking and the mission had that scan already; a
+        late Target 2 point the track accepts still goes to the mission as that scan's detection evidence.
+        One with nothing new is refused (``scan_duplicate_stamp``: its information would count twice)."""
         self.last_ground_update = None
         pose = self._pose_at(scan.stamp)
         if pose is None:
@@ -224,6 +225,9 @@ class DefenderBrain:
                 seen = self._last_intruder_seen  # a late scan must not make the last sighting older
                 self._last_intruder_seen = scan.stamp if seen is None else max(seen, scan.stamp)
         if late_part:
+            if intruder_measured is not None:  # the detection evidence the scan's first part lacked
+                self._advance_mission(scan.stamp, True, intruder_measured, pose.position, *self._estimates(),
+                                      late_part=True)
             return
 
         friendlies_rel = self._rotate_friendlies(scan.friendlies, R)
@@ -405,7 +409,7 @@ class DefenderBrain:
         return ground, intruder
 
     def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector,
-                         ground: TargetMean | None, intruder: TargetMean | None) -> None:
+                         ground: TargetMean | None, intruder: TargetMean | None, late_part: bool = False) -> None:
         before = self.mission.phase
         if intruder is not None and (
             self._last_intruder_seen is None
@@ -427,6 +431,7 @@ class DefenderBrain:
             and abs(own_position[2] - hover) < self.params.mission.takeoff_tolerance,
             collapse_complete=self._collapse_radius is not None
             and self._collapse_radius <= self.params.neutralization.r_stop,
+            late_part=late_part,
         )
         transition = self.mission.update(inputs)
         if transition is None:

@@ -84,6 +84,9 @@ class MissionInputs(NamedTuple):
     own_position: Vector  # (3,), m
     takeoff_complete: bool  # the brain's judgement (altitude reached)
     collapse_complete: bool  # neutralization radius reached r_stop
+    # A scan's Target 2 point that arrived after the rest of that scan (its topics travel apart), which the
+    # manager had already: it adds the point (detection, last sighting), not a second scan of leaving evidence.
+    late_part: bool = False
 
 
 class _Persistence:
@@ -178,7 +181,7 @@ class PhaseManager:
         return self._detection.add(inputs.t, distance <= self.mission.r_detec)
 
     def _left(self, inputs: MissionInputs) -> bool:
-        if not inputs.scan or inputs.target_ground_xy is None:
+        if not inputs.scan or inputs.late_part or inputs.target_ground_xy is None:
             return False
         point = inputs.intruder_measured if inputs.intruder_measured is not None else inputs.intruder_estimate
         if point is None:
