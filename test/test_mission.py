@@ -36,6 +36,7 @@ def inputs(
     target: np.ndarray | None = T1,
     takeoff: bool = True,
     collapse: bool = False,
+    late_part: bool = False,
 ) -> MissionInputs:
     return MissionInputs(
         t=t,
@@ -46,6 +47,7 @@ def inputs(
         own_position=np.array([0.5, 0.0, 0.7]) if own is None else own,
         takeoff_complete=takeoff,
         collapse_complete=collapse,
+        late_part=late_part,
     )
 
 
@@ -265,6 +267,31 @@ def test_leaving_uses_the_estimate_when_the_scan_has_no_measurement() -> None:
     t += SCAN
     transition = manager.update(inputs(t, estimate=at(4.2), own=at(3.0)))
     assert transition is not None and transition.cause == m.RETURN_LEFT
+
+
+def test_a_late_target_2_point_is_no_second_scan_of_leaving_evidence() -> None:
+    """Each scan judged on its estimate, then its Target 2 point arriving late: three scans leave, not two and a
+    half (counted twice, the late parts would end the attack a scan early)."""
+    manager = in_phase1()
+    t = detect(manager, 0.0)
+    for _ in range(2):
+        t += SCAN
+        assert manager.update(inputs(t, estimate=at(4.2), own=at(3.0))) is None
+        assert manager.update(inputs(t, measured=at(4.2), estimate=at(4.2), own=at(3.0), late_part=True)) is None
+    t += SCAN
+    transition = manager.update(inputs(t, estimate=at(4.2), own=at(3.0)))
+    assert transition is not None and transition.cause == m.RETURN_LEFT
+
+
+def test_a_late_target_2_point_counts_for_detection() -> None:
+    manager = in_phase1()
+    t = 0.0
+    for _ in range(manager.mission.detect_scans - 1):
+        t += SCAN
+        assert manager.update(inputs(t, estimate=at(3.0))) is None
+        assert manager.update(inputs(t, measured=at(3.0), estimate=at(3.0), late_part=True)) is None
+    t += SCAN
+    assert manager.update(inputs(t, measured=at(3.0), estimate=at(3.0))) is not None and manager.attacking
 
 
 def test_return_on_loss_after_the_timeout() -> None:
