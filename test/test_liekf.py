@@ -917,3 +917,27 @@ def test_monte_carlo_nees_level(monte_carlo: dict[str, float]) -> None:
                    "by NIS or innovation bias, even by the true command times) did not raise the fraction")
 def test_monte_carlo_nees_in_band_at_90_percent(monte_carlo: dict[str, float]) -> None:
     assert monte_carlo["nees_in_band"] >= 0.90
+
+
+def test_a_hold_whose_fixes_share_one_stamp_but_the_last_does_not_crash() -> None:
+    """Fixes at stamps 0, 0, 0 then 0.25: the line through them passes exactly through the last (leverage 1),
+    whose outlier score was 0/0 and raised ZeroDivisionError out of the hold's exit test."""
+    liekf = TargetLIEKF(PARAMS)
+    N = 0.02**2 * np.eye(3)
+    for y in ([1.0, 0.5, 0.2], [1.01, 0.49, 0.2], [0.99, 0.51, 0.2]):
+        liekf.update(0.0, np.array(y), N)
+    liekf.predict(0.25)
+    result = liekf.update(0.25, np.array([1.2, 0.5, 0.2]), N)
+    assert np.isfinite(result.nis) and np.all(np.isfinite(liekf.estimate().covariance))
+
+
+def test_predicting_to_a_non_finite_time_changes_nothing() -> None:
+    liekf = TargetLIEKF(PARAMS)
+    liekf.update(0.0, np.array([1.0, 0.5, 0.2]), 0.02**2 * np.eye(3))
+    before = liekf.estimate()
+    for t in (math.inf, math.nan):
+        liekf.predict(t)
+    after = liekf.estimate()
+    assert liekf.time == 0.0
+    np.testing.assert_array_equal(after.position, before.position)
+    np.testing.assert_array_equal(after.covariance, before.covariance)

@@ -379,8 +379,8 @@ class TargetLIEKF:
 
     def predict(self, t: float) -> None:
         """Propagate the mean to time ``t`` (s), the covariance when next read (module docstring); a
-        ``t`` not after :attr:`time` is a no-op."""
-        if not t > self._time:
+        ``t`` not after :attr:`time`, or not finite, is a no-op (an inf would leave the mean NaN for good)."""
+        if not self._time < t < math.inf:
             return
         if self._initialized:
             self._advance_mean(t - self._time)
@@ -796,6 +796,7 @@ ZUPT_FIXES_KEPT = 12  # fixes of a hold remembered (>= the fit window at 10 Hz, 
 # A fix is inconsistent with a line when its squared 2D residual exceeds this many times its per-axis
 # variance (over its share 1 − h of the noise for a fitted line): about 4σ per axis.
 FIT_OUTLIER_SCORE = 32.0
+LEVERAGE_ONE_TOLERANCE = 1e-9  # a fix's noise share 1 − h below this: the line passes through it (h = 1)
 # Re-initialization of a lost track (TargetFilterParams.reinit_consistent_fixes, max_speed).
 LOST_FIXES_KEPT = 8  # gated fixes remembered for the consistency test
 REINIT_WINDOW_S = 1.0  # s: the agreeing fixes lie within this of the newest (max_speed motion grows with it)
@@ -944,8 +945,13 @@ def _least_squares(used: list[_Fix]) -> tuple[float, float, float, float, float,
     if stt <= 0.0:
         return None
     ux, uy = sxt / stt, syt / stt
-    scores = [((x - x_mean - ux * (t - t_mean)) ** 2 + (y - y_mean - uy * (t - t_mean)) ** 2)
-              / (1.0 - 1.0 / n - (t - t_mean) ** 2 / stt) for t, x, y, _ in used]
+    scores = []
+    for t, x, y, _ in used:
+        share = 1.0 - 1.0 / n - (t - t_mean) ** 2 / stt
+        # Leverage 1 (the only fix at its time, all others sharing one): the line passes through it, so its
+        # residual tells nothing (0/0); it cannot be shown inconsistent.
+        residual = (x - x_mean - ux * (t - t_mean)) ** 2 + (y - y_mean - uy * (t - t_mean)) ** 2
+        scores.append(residual / share if share > LEVERAGE_ONE_TOLERANCE else 0.0)
     return t_mean, x_mean, y_mean, ux, uy, stt, var_fix, scores
 
 
