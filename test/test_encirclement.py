@@ -384,3 +384,17 @@ def test_unstable_mode_grows_at_the_predicted_rate() -> None:
     # After a few updates the fastest mode dominates the random start.
     assert mode[-1] / mode[-2] == pytest.approx(factor, rel=0.01)
     assert mode[-2] / mode[-3] == pytest.approx(factor, rel=0.01)
+
+
+def test_the_rates_stay_within_omega_max_when_omega_d_exceeds_it() -> None:
+    """ω_d = k_ω s / r exceeds ω_max in the collapse (r → r_stop) or for a fast target: the nominal rate the gap
+    filter predicts the neighbours with is the rate they can turn at (saturated; 16.5 rad/s at r = 0.02 m had
+    the gaps drift 1.35 rad per scan), and the closing limit, relative to ω_d, must not lift ω_i above ω_max."""
+    params = replace(EncirclementParams(), closing_time=0.5)
+    own, target = np.array([0.5, 0.0, 1.0]), np.array([0.0, 0.0, 0.2])
+    collapse = encircle(own, target, np.array([0.3, 0.0]), (2.1, 2.1), params, 0.01, 0.5, radius=0.02)
+    assert 0.0 < collapse.omega <= params.omega_max and collapse.nominal_omega == params.omega_max
+    fast = encircle(own, target, np.array([0.3, 0.0]), (1.0, 0.1), params, 0.01, 0.5, nominal_speed=5.0)
+    assert abs(fast.omega) <= params.omega_max and fast.nominal_omega == params.omega_max
+    slow = encircle(own, target, np.array([0.3, 0.0]), (2.1, 2.1), params, 0.01, 0.5)
+    assert slow.nominal_omega == pytest.approx(params.k_omega * 0.3 / params.r_min)

@@ -86,7 +86,9 @@ class EncircleCommand(NamedTuple):
     """One encirclement set-point, in the Defender's ``odom`` frame.
 
     position: (3,) waypoint, m. velocity: (3,) feed-forward, m/s (z = 0).
-    omega: commanded angular rate ω_i about the target, rad/s. nominal_omega: ω_d, rad/s.
+    omega: commanded angular rate ω_i about the target, rad/s. nominal_omega: ω_d saturated at ±omega_max, rad/s:
+    the rate at which neighbours at equal gaps turn (what the gap filter predicts them with; ω_d itself grows
+    as 1/r in the collapse).
     radius: r_i, m. phase: measured own phase φ_i about the filtered target, rad.
     reference_phase: phase of the waypoint, rad: pass it back as the next call's ``reference_phase``.
     """
@@ -221,7 +223,7 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
       or r_min): the stretch needs ω_i, which needs ω_d, and is at most k_r ‖v_t‖ Δt (0.054 m with the
       paper's gains).
     * ω_i from :func:`phase_law`, with ``closing_time`` > 0 (and gaps, no ``radius`` override) bounded by
-      :func:`closing_limit` with the floor ``closing_floor``/r_min rad.
+      :func:`closing_limit` with the floor ``closing_floor``/r_min rad, then saturated at ±omega_max again.
     * r_i = r_min + max(0, k_r d_r cos α), d_r = ‖v_t‖ Δt, α between the next radial unit vector
       u = [cos(φ_b + ω_i Δt), sin(φ_b + ω_i Δt)] and v_t, i.e. d_r cos α = Δt (u · v_t).
     * Placement radius ρ = r_i, or, with ``approach_limit`` a > 0 (and no ``radius`` override),
@@ -252,8 +254,10 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         spacing = TWO_PI / n_defenders
         k_phi = params.kappa * spacing * spacing
     omega = phase_law(omega_d, gaps, k_phi, params.omega_max, gap_guard)
+    omega_max = params.omega_max
     if params.closing_time > 0.0 and gaps is not None and radius is None:
         omega = closing_limit(omega, omega_d, gaps, params.closing_floor / base_radius, params.closing_time)
+        omega = max(-omega_max, min(omega_max, omega))  # the limit is relative to ω_d, which may exceed ω_max
     base = phase
     if reference_phase is not None:
         if not math.isfinite(reference_phase):
@@ -278,7 +282,7 @@ def encircle(own_position: Vector, target_position: Vector, target_velocity_xy: 
         position=np.array((tx + vx * dt + placed * ux + px, ty + vy * dt + placed * uy + py, tz + height)),
         velocity=np.array((vx - tangential * uy, vy + tangential * ux, 0.0)),
         omega=omega,
-        nominal_omega=omega_d,
+        nominal_omega=max(-omega_max, min(omega_max, omega_d)),
         radius=radius,
         phase=phase,
         reference_phase=(next_phase + math.pi) % TWO_PI - math.pi,
