@@ -240,6 +240,9 @@ def test_a_refused_target_point_does_not_move_the_gaps() -> None:
     centre, std = gap_centre(target_rel, estimated, params, intruder=True, refused=True)
     np.testing.assert_array_equal(centre, estimated)
     assert std == params.estimate_std
+    # No estimate at the stamp (every scan under latency): a refused point gives no centre, not the outlier.
+    assert gap_centre(outlier, None, params, refused=True) is None
+    assert gap_centre(target_rel, None, params) == (target_rel, params.measurement_std)
     nominal = measure_gaps(target_rel, friendlies_rel, SIGMA, MIN_R, target_std=params.estimate_std)
     assert nominal is not None
     predicted = math.sqrt(nominal.covariance[0])

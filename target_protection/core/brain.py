@@ -248,11 +248,11 @@ class DefenderBrain:
             refused = update is not None and update.nis > gap_params.centre_outlier_nis  # NaN: not computed
             if centre_rel is None:
                 centre_rel, refused = estimated, True
-            if centre_rel is not None:
-                centre_rel, centre_std = gap_centre(centre_rel, estimated, gap_params,
-                                                     intruder=encircled == "intruder", refused=refused)
-                gaps = measure_gaps(centre_rel, friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
-                                    gap_params.radial_band, centre_std)
+            centre = None if centre_rel is None else gap_centre(centre_rel, estimated, gap_params,
+                                                                intruder=encircled == "intruder", refused=refused)
+            if centre is not None:
+                gaps = measure_gaps(centre[0], friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
+                                    gap_params.radial_band, centre[1])
                 if gaps is not None:
                     self.gap_filter.update(gaps)
         self.flocking.observe(scan.stamp, friendlies_rel)

@@ -297,7 +297,7 @@ def measure_gaps(target_rel: Vector, friendlies_rel: Vector, measurement_std: fl
 
 
 def gap_centre(measured_rel: Vector, estimated_rel: Vector | None, params: PhaseFilterParams,
-               intruder: bool = False, refused: bool = False) -> tuple[Vector, float]:
+               intruder: bool = False, refused: bool = False) -> tuple[Vector, float] | None:
     """The centre one scan's gaps are measured about, relative to the ego (m, odom orientation), and its
     σ per axis (m), for :func:`measure_gaps`'s ``target_rel`` and ``target_std`` (module doc, *Centre*).
 
@@ -305,10 +305,12 @@ def gap_centre(measured_rel: Vector, estimated_rel: Vector | None, params: Phase
     scan's stamp minus the own position there, or None (no estimate at that stamp): then the raw vector
     alone. intruder: the centre is Target 2 (its filter's error decorrelates faster than Target 1's).
     refused: ``measured_rel`` is an outlier (its NIS in the target filter above ``centre_outlier_nis``): then
-    the estimate alone.
+    the estimate alone, and None (no centre: no gaps from this scan) without an estimate.
     With α = ``raw_centre_weight`` (``raw_centre_weight_intruder`` for Target 2): α m + (1 − α) ê,
     variance α²σ² + (1 − α)² ``estimate_std``².
     """
+    if refused and estimated_rel is None:
+        return None
     alpha = 0.0 if refused else params.raw_centre_weight_intruder if intruder else params.raw_centre_weight
     if estimated_rel is None or alpha >= 1.0:
         return measured_rel, params.measurement_std
