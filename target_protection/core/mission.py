@@ -31,7 +31,12 @@ Rules, evaluated at every :meth:`PhaseManager.update` (at most one transition pe
 * TRANSITION (attack) → PHASE2 once the Defender is within ``arrival_factor·r_min`` (horizontal) of Target
   2's estimate.
 * Red zone (TRANSITION attack, PHASE2) → NEUTRALIZATION, latched: decided on Target 2's *estimate* (its
-  filter gates outliers, so one spoofed point cannot trigger it); without an estimate, no decision.
+  filter gates outliers, so one spoofed point cannot trigger it); without an estimate, no decision. On the
+  flight back (TRANSITION return; SPEC §6 names TRANSITION without its kind) Target 2 must first be detected
+  again, with persistence: the track was usually dropped as lost, and one fake report inside r_safe would
+  restart it there and neutralize at once. An attacker already inside the red zone costs ``detect_scans``
+  scans (0.2–0.3 s). Latched means also when Target 2 is lost afterwards: the Defender holds its last
+  set-point and turns to search for it.
 * Leaving (TRANSITION attack, PHASE2): Target 2 beyond ``r_detec + zone_hysteresis`` for the same
   persistence as detection — per scan, on the accepted point, or on the estimate when the scan has none; a
   point inside ``r_detec + zone_hysteresis`` resets the run. Lost: no accepted intruder point for

@@ -195,7 +195,9 @@ class EncirclementParams:
 
     r_min: float = 0.5
     k_phi: float = 2.1  # rad²/s: phase-law gain (used as is unless kappa is set)
-    kappa: float = 0.0  # if > 0: k_phi = kappa·(2π/n)² with n = seen Defenders + 1 (large swarms)
+    # if > 0: k_phi = kappa·(2π/n)² with n = seen Defenders + 1 (large swarms, all-round vision: a scan that misses
+    # some raises k_phi by (n/n_seen)²; the swarm-N scenarios derive k_phi from their configured n instead)
+    kappa: float = 0.0
     k_r: float = 15.0
     k_omega: float = 1.1
     # s: ω_d = k_ω ‖v_t‖/r uses the target filter's speed low-passed with this time constant (first order;
