@@ -325,6 +325,28 @@ def test_second_detection_after_a_return() -> None:
         m.TAKEOFF_COMPLETE, m.ATTACK, m.RETURN_LEFT, m.RETURNED, m.ATTACK]
 
 
+def test_on_the_flight_back_the_red_zone_waits_for_a_new_detection() -> None:
+    """Returning, one report inside r_safe (a fake that restarted a dropped track) does not neutralize; a real
+    attacker there is detected with persistence, then the red zone applies at the next tick."""
+    manager = in_phase1()
+    t = detect(manager, 0.0)
+    for _ in range(3):
+        t += SCAN
+        manager.update(inputs(t, measured=at(4.5), estimate=at(4.5), own=at(3.0)))
+    assert manager.returning
+    t += SCAN
+    assert manager.update(inputs(t, measured=at(0.5), estimate=at(0.5), own=at(2.0))) is None
+    t += SCAN
+    assert manager.update(inputs(t, estimate=at(0.5), own=at(2.0))) is None and manager.returning
+    t += SCAN
+    assert manager.update(inputs(t, measured=at(0.5), estimate=at(0.5), own=at(2.0))) is None
+    t += SCAN
+    transition = manager.update(inputs(t, measured=at(0.5), estimate=at(0.5), own=at(2.0)))
+    assert transition is not None and transition.cause == m.ATTACK  # the third report in the zone
+    transition = manager.update(inputs(t + 0.01, scan=False, estimate=at(0.5), own=at(2.0)))
+    assert transition is not None and transition.to_phase is Phase.NEUTRALIZATION and transition.cause == m.RED_ZONE
+
+
 def test_detection_during_the_flight_back() -> None:
     manager = in_phase1()
     t = detect(manager, 0.0)
