@@ -429,7 +429,10 @@ class PhaseGapFilter:
 
         law_gain: k_φ of the neighbours' phase law, rad²/s (0: none). With exactly two neighbours (n = 3)
         u_k, u_j are the leader's and the follower's own phase-law corrections, predicted from the
-        estimated gaps while both are measured (module doc, *Neighbours' phase law*); otherwise 0.
+        estimated gaps while both are measured (module doc, *Neighbours' phase law*); otherwise 0. "Exactly
+        two" is the last scan's count: in a larger swarm a scan that misses all but two (a limited view,
+        dropouts) would switch the law on about gaps that hold several Defenders; no shipped scenario combines
+        n ≥ 4 with partial views, and the swarm-N scenarios run without the law (a radial band).
         The covariance is propagated lazily (at the next update or read): the linear part of the model is
         time-invariant, so one closed-form step over the elapsed time equals the tick-by-tick one.
         """
