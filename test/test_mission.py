@@ -310,13 +310,19 @@ def test_return_on_loss_after_the_timeout() -> None:
     assert t - last_seen == pytest.approx(params.intruder_lost_timeout_s, abs=0.011)
 
 
-def test_second_detection_after_a_return() -> None:
+def returning_after_a_detection(distance: float = 4.5) -> tuple[PhaseManager, float]:
+    """A manager that detected an attack, then saw Target 2 ``distance`` m out for three scans: flying back."""
     manager = in_phase1()
     t = detect(manager, 0.0)
     for _ in range(3):
         t += SCAN
-        manager.update(inputs(t, measured=at(4.5), estimate=at(4.5), own=at(3.0)))
+        manager.update(inputs(t, measured=at(distance), estimate=at(distance), own=at(3.0)))
     assert manager.returning
+    return manager, t
+
+
+def test_second_detection_after_a_return() -> None:
+    manager, t = returning_after_a_detection()
     t += 0.01
     assert manager.update(inputs(t, scan=False, own=at(0.5))) is not None
     assert manager.phase is Phase.PHASE1
@@ -328,12 +334,7 @@ def test_second_detection_after_a_return() -> None:
 def test_on_the_flight_back_the_red_zone_waits_for_a_new_detection() -> None:
     """Returning, one report inside r_safe (a fake that restarted a dropped track) does not neutralize; a real
     attacker there is detected with persistence, then the red zone applies at the next tick."""
-    manager = in_phase1()
-    t = detect(manager, 0.0)
-    for _ in range(3):
-        t += SCAN
-        manager.update(inputs(t, measured=at(4.5), estimate=at(4.5), own=at(3.0)))
-    assert manager.returning
+    manager, t = returning_after_a_detection()
     t += SCAN
     assert manager.update(inputs(t, measured=at(0.5), estimate=at(0.5), own=at(2.0))) is None
     t += SCAN
@@ -348,12 +349,7 @@ def test_on_the_flight_back_the_red_zone_waits_for_a_new_detection() -> None:
 
 
 def test_detection_during_the_flight_back() -> None:
-    manager = in_phase1()
-    t = detect(manager, 0.0)
-    for _ in range(3):
-        t += SCAN
-        manager.update(inputs(t, measured=at(5.0), estimate=at(5.0), own=at(3.0)))
-    assert manager.returning
+    manager, t = returning_after_a_detection(5.0)
     t = detect(manager, t, distance=3.2, own=at(2.0))
     assert manager.transitions[-1].from_phase is Phase.TRANSITION and manager.attacking
 
