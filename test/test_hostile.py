@@ -74,7 +74,7 @@ def _nominal() -> list[Tick]:
 
 BOUND = brain_module.INPUT_BOUND
 GAP = brain_module.MAX_ODOMETRY_GAP_S
-HISTORY = brain_module._ODOMETRY_HISTORY_S
+HISTORY = brain_module.ODOMETRY_HISTORY_S
 FUTURE = DefenderParams().target_ground.future_tolerance_s
 
 ODOMETRY_FAULTS: dict[str, str | None] = {  # fault → the counter it must land in (None: decided by its stamp)

@@ -186,3 +186,21 @@ def test_scenarios_are_values() -> None:
     with pytest.raises(ParameterError) as info:
         replace(s, n_defenders=1).validate()
     assert info.value.key == "n_defenders"
+
+
+def test_combinations_that_leave_a_run_meaningless_are_refused() -> None:
+    """A latency beyond what the Defenders process (no target ever tracked), a scan rate too slow for the
+    detection persistence (no attack ever detected), a vehicle loop the 100 Hz step cannot integrate; the
+    limits themselves are accepted."""
+    error = refused("sensors.latency_s", {"sensors.latency_s": 0.45, "sensors.latency_jitter_s": 0.05})
+    assert "0.5" in str(error)
+    load_scenario("paper", {"sensors.latency_s": 0.4, "sensors.latency_jitter_s": 0.05})
+    refused("sensors.latency_s", {"sensors.latency_s": 0.3, "defender.target_aerial.max_lag_s": 0.3})
+    refused("sensors.latency_s", {"sensors.latency_s": 1.0, "defender.target_ground.max_lag_s": 2.0,
+                                  "defender.target_aerial.max_lag_s": 2.0})  # the odometry kept: 1 s
+    assert "detect_window_s" in str(refused("sensors.rate_hz", {"sensors.rate_hz": 3.0}))
+    load_scenario("paper", {"sensors.rate_hz": 4.0})  # 3 scans exactly 0.5 s apart
+    load_scenario("paper", {"sensors.rate_hz": 3.0, "defender.mission.detect_window_s": 0.7})
+    refused("vehicle.natural_frequency", {"vehicle.natural_frequency": 100.0})
+    refused("intruder.vehicle.natural_frequency", {"intruder.vehicle.natural_frequency": 95.0})
+    load_scenario("paper", {"vehicle.natural_frequency": 80.0})

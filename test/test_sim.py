@@ -14,7 +14,7 @@ from target_protection.analysis.runlog import world_to_odom as to_odom
 from target_protection.core.types import Command, SensorScan
 from target_protection.sim.scenario import SIM_DT, load_scenario
 from target_protection.sim.targets import GroundTarget, GroundTargetParams, Intruder, IntruderParams
-from target_protection.sim.vehicles import Vehicle, VehicleParams
+from target_protection.sim.vehicles import Vehicle, VehicleParams, step_is_stable
 from target_protection.sim.world import World, WorldTruth
 
 Commander = Callable[[World], dict[str, Command]]
@@ -719,3 +719,23 @@ def test_to_odom_broadcasts_and_inverts_the_start_pose() -> None:
         c, s = math.cos(row[3]), math.sin(row[3])
         np.testing.assert_allclose(out, np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ point + row[:3], atol=1e-12)
     np.testing.assert_allclose(to_odom(rows[0], points), [to_odom(rows[0], p) for p in points], atol=1e-15)
+
+
+@pytest.mark.parametrize("zeta", [0.9, 0.3, 2.0])
+def test_the_vehicle_step_stability_bound_is_where_the_simulated_loop_diverges(zeta: float) -> None:
+    """step_is_stable's closed form against the step itself: a small offset (no limit reached) decays just below
+    the bound and grows just above it."""
+    def final_error(wn: float) -> float:
+        params = VehicleParams(natural_frequency=wn, damping_ratio=zeta, command_lag_s=0.0, max_speed=1e9,
+                               max_accel=1e12)
+        vehicle = Vehicle(params, SIM_DT, (1e-6, 0.0, 1.0), setpoint=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0))
+        for _ in range(3000):
+            vehicle.advance(0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+        return abs(vehicle.x)
+
+    x_bound = min(1.0 / zeta, 2.0 * (math.sqrt(zeta * zeta + 1.0) - zeta))
+    below, above = 0.97 * x_bound / SIM_DT, 1.03 * x_bound / SIM_DT
+    assert step_is_stable(VehicleParams(natural_frequency=below, damping_ratio=zeta), SIM_DT)
+    assert not step_is_stable(VehicleParams(natural_frequency=above, damping_ratio=zeta), SIM_DT)
+    assert final_error(below) < 1e-6 and final_error(above) > 1e-3
+    assert step_is_stable(VehicleParams(), SIM_DT)

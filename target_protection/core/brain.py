@@ -44,7 +44,8 @@ from target_protection.core.types import Command, Counters, Odometry, Phase, Sen
 from target_protection.core.validation import ParameterError
 
 RUNTIME_SECTIONS = ("encirclement", "neutralization")  # parameter sections changeable while running
-_ODOMETRY_HISTORY_S = 1.0  # odometry kept to place delayed scans at their capture pose
+ODOMETRY_HISTORY_S = 1.0
+"""s of odometry kept to place delayed scans at their capture pose (older scans are refused, ``scan_too_old``)."""
 INPUT_BOUND = 1e6
 """m, m/s: odometry positions and velocities and relative points beyond this are refused as implausible
 (and their products would overflow the filters' arithmetic long before float's range ends)."""
@@ -173,7 +174,7 @@ class DefenderBrain:
         if self._start_height is None:
             self._start_height = z
         history.append(odometry)
-        while history[0].stamp < stamp - _ODOMETRY_HISTORY_S:
+        while history[0].stamp < stamp - ODOMETRY_HISTORY_S:
             history.popleft()
         return True
 

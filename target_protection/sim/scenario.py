@@ -30,6 +30,7 @@ from typing import Any
 
 import yaml
 
+from target_protection.core.brain import ODOMETRY_HISTORY_S
 from target_protection.core.params import DefenderParams
 from target_protection.core.validation import (
     ParameterError,
@@ -43,7 +44,7 @@ from target_protection.core.validation import (
 )
 from target_protection.sim.sensors import OdometryParams, SensorParams
 from target_protection.sim.targets import GroundTargetParams, IntruderParams
-from target_protection.sim.vehicles import VehicleParams
+from target_protection.sim.vehicles import VehicleParams, step_is_stable
 
 SIM_DT = 0.01
 """The world's fixed step, s (100 Hz): one brain tick per world step."""
@@ -164,6 +165,27 @@ class Scenario:
                                  f"must equal the simulator rate {1.0 / SIM_DT:g} Hz, got {rate!r}")
         if self.sensors.rate_hz * SIM_DT > 1.0:
             raise ParameterError("sensors.rate_hz", f"must be <= {1.0 / SIM_DT:g} Hz, got {self.sensors.rate_hz!r}")
+        mission = self.defender.mission
+        scan_period = max(1, round(1.0 / (self.sensors.rate_hz * SIM_DT))) * SIM_DT  # as the world schedules it
+        span = (mission.detect_scans - 1) * scan_period
+        if span > mission.detect_window_s + 1e-9:
+            # Persistence needs detect_scans scans within the window: at this rate no attack is ever detected.
+            raise ParameterError("sensors.rate_hz", f"{self.sensors.rate_hz!r} Hz puts {mission.detect_scans} scans "
+                                 f"{span:.3g} s apart, beyond defender.mission.detect_window_s "
+                                 f"({mission.detect_window_s!r} s): no attack would ever be detected")
+        delay = self.sensors.latency_s + self.sensors.latency_jitter_s
+        oldest = min(self.defender.target_ground.max_lag_s, self.defender.target_aerial.max_lag_s,
+                     ODOMETRY_HISTORY_S)
+        if delay >= oldest:
+            # Every scan would arrive older than the Defenders take (counted too_old): no target is ever tracked.
+            raise ParameterError("sensors.latency_s", f"latency_s + latency_jitter_s ({delay!r} s) must be below "
+                                 f"the oldest scan a Defender processes ({oldest!r} s: the target filters' "
+                                 "max_lag_s, the odometry it keeps)")
+        for key, vehicle in (("vehicle", self.vehicle), ("intruder.vehicle", self.intruder.vehicle)):
+            if not step_is_stable(vehicle, SIM_DT):
+                raise ParameterError(f"{key}.natural_frequency",
+                                     f"{vehicle.natural_frequency!r} rad/s with damping_ratio {vehicle.damping_ratio!r}"
+                                     f" makes the {1.0 / SIM_DT:g} Hz vehicle step unstable")
         sensor_fov = self.sensors.horizontal_fov
         believed_fov = self.defender.yaw.field_of_view
         if sensor_fov is not None and believed_fov > sensor_fov * (1.0 + 1e-12):
@@ -186,7 +208,6 @@ class Scenario:
             raise ParameterError("loss.names", f"unknown Defender {unknown[0]!r} (have {have})")
         if len(self.loss.names) >= self.n_defenders:
             raise ParameterError("loss.names", "must leave at least one Defender")
-        mission = self.defender.mission
         intruder = self.intruder
         if intruder.enabled and intruder.attack_start_s >= self.duration_s:
             raise ParameterError("intruder.attack_start_s", f"must be < duration_s ({self.duration_s}) "

@@ -64,6 +64,18 @@ class IntruderVehicleParams(VehicleParams):
     max_accel: float = 1.0
 
 
+def step_is_stable(params: VehicleParams, dt: float) -> bool:
+    """Whether :meth:`Vehicle.advance`'s semi-implicit Euler step of the linear loop is stable at ``dt`` s.
+
+    The step maps (x, v) by [[1 − k_p dt², dt (1 − k_d dt)], [−k_p dt, 1 − k_d dt]] (k_p = ω_n², k_d = 2ζω_n):
+    determinant 1 − k_d dt and trace 2 − k_p dt² − k_d dt, so its eigenvalues lie inside the unit circle
+    exactly when ζ ω_n dt < 1 and ω_n dt < 2(√(ζ² + 1) − ζ) (at 100 Hz and ζ = 0.9: ω_n < 89 rad/s).
+    Near that bound the discrete loop's own ω_n and ζ already differ from the continuous ones (by 2 % at
+    the default 4 rad/s: 4.075 rad/s, 0.917)."""
+    x, zeta = params.natural_frequency * dt, params.damping_ratio
+    return zeta * x < 1.0 and x < 2.0 * (math.sqrt(zeta * zeta + 1.0) - zeta)
+
+
 def lag_ticks(lag_s: float, dt: float) -> int:
     """Whole world steps of a delay of ``lag_s`` seconds (nearest, ≥ 0)."""
     return max(0, round(lag_s / dt))
