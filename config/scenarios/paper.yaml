@@ -6,7 +6,7 @@ sensors:
   rate_hz: 10.0              # 10 Hz scans, 100 Hz prediction (the world step)
   noise_std: 0.02            # m per axis (the paper's "variance 0.02 m" is a standard deviation)
 intruder:
-  attack_start_s: 33.0       # 3 s takeoff + 30 s of Phase 1
+  attack_start_s: 33.0       # after >= 30 s of Phase 1 (the Defenders reach it by 1.5 s)
 defender:
   encirclement:              # paper gains
     r_min: 0.5

@@ -129,7 +129,7 @@ class IntruderParams:
     """Target 2 (SPEC §7). Distances m (horizontal unless said), speeds m/s, times s."""
 
     enabled: bool = True
-    attack_start_s: float = 33.0  # 3 s takeoff + 30 s of Phase 1
+    attack_start_s: float = 33.0  # s: after >= 30 s of Phase 1 (the Defenders reach it by 1.5 s)
     start_distance_m: float = 6.0  # horizontal, from Target 1, at a random bearing
     base_altitude_m: float = 0.8
     speed: tuple[float, float] = (0.15, 0.30)  # pursuit speed U(a, b), drawn once
