@@ -424,6 +424,19 @@ def test_undefended_target_is_breached_by_most_attacks() -> None:
     assert 19.0 < np.median(times[True]) < np.median(times[False]) < 300.0
 
 
+def test_the_attacker_settles_over_a_target_it_has_caught_up_with() -> None:
+    """Pursuit at 0.3 m/s of a target driving straight at 0.1 m/s: once the carrot is on it, the attacker
+    moves with it, horizontally over it (feed-forward at the pursuit speed held it 9 cm ahead)."""
+    intruder = Intruder(IntruderParams(speed=(0.3, 0.3)), SIM_DT, np.random.default_rng(1), (0.0, 0.0))
+    tx = 0.0
+    for _ in range(9000):  # 90 s: 6 m at a 0.2 m/s closing speed takes 30 s
+        tx += 0.1 * SIM_DT
+        intruder.step(tx, 0.0, 0.2)
+    vehicle = intruder.vehicle
+    assert math.hypot(vehicle.x - tx, vehicle.y) < 0.005
+    assert vehicle.vx == pytest.approx(0.1, abs=1e-3) and abs(vehicle.vy) < 1e-3
+
+
 def test_evasive_altitude_is_a_clamped_random_walk() -> None:
     """The set-point starts at the base altitude and steps U(−0.3, 0.3) m every U(2, 4) s, each step from the
     previous set-point (a walk, not a redraw around the base), clamped to [floor, ceiling]."""

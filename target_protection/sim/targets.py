@@ -244,11 +244,12 @@ class Intruder:
                 self._cx += fx * dt
                 self._cy += fy * dt
         elif self.mode is not IntruderMode.HOLD and gap > 1e-9:
-            speed = self.pursuit_speed
-            advance = min(speed * dt, gap)  # the carrot stops on Target 1, it does not overshoot
+            advance = min(self.pursuit_speed * dt, gap)  # the carrot stops on Target 1, it does not overshoot
             self._cx += advance * dx / gap
             self._cy += advance * dy / gap
-            fx, fy = speed * dx / gap, speed * dy / gap
+            # The carrot's own velocity: on Target 1 it moves with it. The pursuit speed there (the carrot
+            # catching up a tick at a time) held the attacker kd/kp (v_pursuit − v_t) ≈ 9 cm ahead of Target 1.
+            fx, fy = advance / dt * dx / gap, advance / dt * dy / gap
         z = tz if p.dive and horizontal <= p.dive_distance_m else self.altitude_setpoint
         setpoint = veh.delay((self._cx, self._cy, z, fx, fy, 0.0))
         assert setpoint is not None  # the intruder's own set-point is always present
