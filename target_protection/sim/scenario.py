@@ -144,6 +144,11 @@ class Scenario:
         return SIM_DT
 
     @property
+    def scan_period_ticks(self) -> int:
+        """World steps between a Defender's scans: 1/``sensors.rate_hz`` rounded to whole steps (at least one)."""
+        return max(1, round(1.0 / (self.sensors.rate_hz * SIM_DT)))
+
+    @property
     def defender_names(self) -> tuple[str, ...]:
         """``d1`` … ``dn``."""
         return tuple(f"d{i + 1}" for i in range(self.n_defenders))
@@ -166,8 +171,7 @@ class Scenario:
         if self.sensors.rate_hz * SIM_DT > 1.0:
             raise ParameterError("sensors.rate_hz", f"must be <= {1.0 / SIM_DT:g} Hz, got {self.sensors.rate_hz!r}")
         mission = self.defender.mission
-        scan_period = max(1, round(1.0 / (self.sensors.rate_hz * SIM_DT))) * SIM_DT  # as the world schedules it
-        span = (mission.detect_scans - 1) * scan_period
+        span = (mission.detect_scans - 1) * self.scan_period_ticks * SIM_DT  # scans as the world schedules them
         if span > mission.detect_window_s + 1e-9:
             # Persistence needs detect_scans scans within the window: at this rate no attack is ever detected.
             raise ParameterError("sensors.rate_hz", f"{self.sensors.rate_hz!r} Hz puts {mission.detect_scans} scans "

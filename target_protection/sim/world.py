@@ -148,7 +148,7 @@ class World:
         self.defender_names: list[str] = list(scenario.defender_names)
         self._drift = scenario.odometry.drifts
         self._r_detec = scenario.defender.mission.r_detec
-        self._scan_period = max(1, round(1.0 / (scenario.sensors.rate_hz * SIM_DT)))
+        self._scan_period = scenario.scan_period_ticks
         self._duration_ticks = _ticks(scenario.duration_s)
         self._attack_tick = _ticks(scenario.intruder.attack_start_s) if scenario.intruder.enabled else None
         self._removals = sorted((_ticks(t), name) for name, t in zip(scenario.loss.names, scenario.loss.times_s,
