@@ -17,7 +17,7 @@ from stepping import commands, step_brains
 import target_protection.core as core
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.params import DefenderParams
-from target_protection.core.phase_gaps import gap_centre, measure_gaps
+from target_protection.core.phase_gaps import GapMeasurement, gap_centre, measure_gaps
 from target_protection.core.types import Command, Odometry, Phase, SensorScan
 from target_protection.sim.scenario import load_scenario
 from target_protection.sim.world import World
@@ -328,6 +328,46 @@ def test_a_repeated_tick_integrates_nothing() -> None:
     first = brain.step(1.0)
     assert brain.step(1.0) is first and brain.step(0.999) is first
     assert brain.counters["step_not_after_last"] == 2
+
+
+def test_a_delayed_scan_measures_the_gaps_about_the_estimate_at_its_stamp_and_brings_them_forward() -> None:
+    """Under sensor latency (50 ms) a scan reaches the brain after its target filter and gap filter have
+    moved past its stamp: the gaps are measured about the blend of the raw point with the filter's mean
+    *at the stamp* (not the raw point alone) and brought forward by the gap motion predicted since (not
+    read as current)."""
+    import copy
+
+    scenario = load_scenario("latency")
+    world = World(scenario, seed=1)
+    brains = {name: DefenderBrain(scenario.defender) for name in world.defender_names}
+    name = world.defender_names[0]
+    while world.t < 10.0 or not world.scans(name):
+        world.step(commands(step_brains(world, brains)))
+    brain, scan = brains[name], world.scans(name)[0]
+    brain.on_odometry(world.odometry(name))
+    assert brain.phase is Phase.PHASE1 and brain.gap_filter.initialized and len(scan.friendlies) == 2
+    assert brain.ground.time > scan.stamp
+    pose = brain._pose_at(scan.stamp)
+    assert pose is not None
+    params = brain.params.phase_filter
+    friendlies = scan.friendlies @ pose.rotation.T
+    raw = scan.target_ground @ pose.rotation.T
+
+    def gaps_about(estimated: np.ndarray | None) -> GapMeasurement | None:
+        centre, centre_std = gap_centre(raw, estimated, params)
+        return measure_gaps(centre, friendlies, params.measurement_std, params.min_radius, params.radial_band,
+                            centre_std)
+
+    taken = copy.deepcopy(brain)
+    taken.ground.update(scan.stamp, raw + pose.position, pose.rotation @ brain._measurement_cov @ pose.rotation.T)
+    at_stamp = taken.ground.mean_at(scan.stamp)
+    assert at_stamp is not None
+    expected, as_before = copy.deepcopy(brain.gap_filter), copy.deepcopy(brain.gap_filter)
+    expected.update(gaps_about(at_stamp.position - pose.position), scan.stamp)
+    as_before.update(gaps_about(None))  # the raw point alone, read as current
+    brain.on_scan(scan)
+    assert brain.gap_filter.state() == expected.state()
+    assert abs(brain.gap_filter.state()[0] - as_before.state()[0]) > 1e-4
 
 
 def test_a_scan_without_the_centre_point_still_measures_the_gaps_about_the_estimate() -> None:

@@ -556,6 +556,44 @@ def test_delayed_measurements_give_the_in_order_result(hostile: bool) -> None:
     assert_same_estimate(late.estimate(), in_order.estimate(), tol=1e-9)
 
 
+def test_the_mean_at_a_past_stamp_is_the_mean_the_filter_had_then() -> None:
+    """mean_at(s) of a filter that has run on is the mean of a copy stopped at s: to the bit at an update's
+    stamp (its posterior) and at the current time (mean()), to rounding between updates (one prediction
+    step from the last posterior against the copy's tick-by-tick ones); None before the start, beyond the
+    history (max_lag_s), after the current time and without a track."""
+    rng = np.random.default_rng(11)
+    truth = unicycle_truth(rng, 6.0)
+    fixes = [(row[0], row[[1, 2, 6]] + rng.normal(0.0, SIGMA, 3)) for row in truth[10::10]]
+    running = TargetLIEKF(PARAMS)
+    assert running.mean_at(0.0) is None
+    stopped_at: dict[float, TargetLIEKF] = {}
+    fix_iter = iter(fixes)
+    next_fix = next(fix_iter, None)
+    for k in range(1, 601):
+        t = k * 0.01
+        running.predict(t)
+        if next_fix is not None and next_fix[0] <= t + 1e-12:
+            running.update(next_fix[0], next_fix[1], N_ISO)
+            next_fix = next(fix_iter, None)
+        stopped_at[t] = deepcopy(running)
+    now = running.time
+    assert running.mean_at(now) is running.mean()
+    for ago, exact in ((0.1, True), (0.3, True), (0.13, False), (0.47, False)):  # updates are 0.1 s apart
+        stamp = min(stopped_at, key=lambda t: abs(t - (now - ago)))
+        past, expected = running.mean_at(stamp), stopped_at[stamp].mean()
+        assert past is not None and (past.stamp, past.stopped) == (expected.stamp, expected.stopped)
+        got = (*past.position, past.heading, past.yaw_rate, past.speed)
+        want = (*expected.position, expected.heading, expected.yaw_rate, expected.speed)
+        assert got == want if exact else got == pytest.approx(want, abs=1e-12)
+    assert running.mean_at(now - 0.5 * PARAMS.max_lag_s) is not None
+    assert running.mean_at(now - 2.0 * PARAMS.max_lag_s) is None  # before the history kept
+    assert running.mean_at(now + 0.01) is None
+    assert running.mean_at(math.nan) is None
+    first = TargetLIEKF(PARAMS)
+    first.update(1.0, fixes[0][1], N_ISO)
+    assert first.mean_at(0.99) is None and first.mean_at(1.0) is first.mean()
+
+
 def test_refused_measurements_are_counted_and_leave_the_state_untouched() -> None:
     liekf, row = moving_filter()
     before = liekf.estimate()

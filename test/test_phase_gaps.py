@@ -11,6 +11,7 @@ from scipy.linalg import expm
 from target_protection.core.encirclement import phase_law
 from target_protection.core.params import PhaseFilterParams
 from target_protection.core.phase_gaps import (
+    MOTION_HISTORY,
     GapMeasurement,
     PhaseGapFilter,
     gap_centre,
@@ -440,6 +441,55 @@ def test_predict_moves_gaps_with_the_rates() -> None:
         f.predict(-0.01, 0.0, 0.0)
     with pytest.raises(ValueError):
         f.predict(0.01, math.nan, 0.0)
+
+
+def timed_predicts(f: PhaseGapFilter, ticks: range, timed: bool = True) -> PhaseGapFilter:
+    """``f`` predicted at 100 Hz through ``ticks`` (tick k reaches t = k/100 s) with ω_d − ω_i = 0.4 rad/s
+    and the neighbours' law on; untimed (no ``t``) if not ``timed``."""
+    for k in ticks:
+        f.predict(0.01, own_rate=0.6, nominal_rate=1.0, law_gain=1.5, t=k / 100 if timed else None)
+    return f
+
+
+def gaps_measurement(gaps: tuple[float, ...], n: int) -> GapMeasurement:
+    return measurement(*gaps[:2], n=2) if n == 2 else measurement(gaps[0], n=1)
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_a_late_scan_is_brought_forward_by_the_motion_predicted_since_its_stamp(n: int) -> None:
+    """A scan of the gaps as they were at a stamp 4 ticks before the filter's last timed predict (sensor
+    latency), given that stamp, updates as a scan of the gaps now would (to rounding); without it, it is
+    read as current and is off by the motion since. A stamp at or after the last timed predict, or an
+    untimed filter, changes nothing; a stamp older than the motion remembered is brought forward by all
+    of it (from the oldest step kept)."""
+    params = PhaseFilterParams()
+
+    def fresh() -> PhaseGapFilter:
+        return exercised(params, n, seed=3)  # rate states and a correlated covariance
+
+    then = timed_predicts(fresh(), range(1, 7)).state()[:2]  # the gaps at t = 0.06 s
+    now = timed_predicts(fresh(), range(1, 11)).state()[:2]  # at t = 0.10 s
+    assert abs(now[0] - then[0]) > 0.01
+    late, current = timed_predicts(fresh(), range(1, 11)), timed_predicts(fresh(), range(1, 11))
+    assert late.update(gaps_measurement(then, n), stamp=0.06) and current.update(gaps_measurement(now, n))
+    assert late.state() == pytest.approx(current.state(), abs=1e-12)
+    assert late.state_covariance() == pytest.approx(current.state_covariance(), abs=1e-15)
+    as_current = timed_predicts(fresh(), range(1, 11))
+    as_current.update(gaps_measurement(then, n))
+    assert abs(as_current.state()[0] - current.state()[0]) > 1e-3
+    for stamp, timed in ((0.1, True), (0.2, True), (0.06, False)):  # nothing to bring it forward by
+        given, without = timed_predicts(fresh(), range(1, 11), timed), timed_predicts(fresh(), range(1, 11), timed)
+        given.update(gaps_measurement(then, n), stamp=stamp)
+        without.update(gaps_measurement(then, n))
+        assert given.state() == without.state()
+    last = MOTION_HISTORY + 20
+    oldest = timed_predicts(fresh(), range(1, last - MOTION_HISTORY + 2)).state()[:2]  # the oldest step kept
+    newest = timed_predicts(fresh(), range(1, last + 1)).state()[:2]
+    shifted = tuple(z + (b - a) for z, a, b in zip(then, oldest, newest, strict=True))
+    old, reference = timed_predicts(fresh(), range(1, last + 1)), timed_predicts(fresh(), range(1, last + 1))
+    old.update(gaps_measurement(then, n), stamp=0.0)
+    reference.update(gaps_measurement(shifted, n))
+    assert old.state() == pytest.approx(reference.state(), abs=1e-12)
 
 
 @pytest.mark.parametrize("n", [1, 2])

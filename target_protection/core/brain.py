@@ -7,8 +7,9 @@ decentralization is a property of the type signatures: nothing else can reach a 
 
 Per sensor scan (10 Hz) it forms virtual global measurements ``y = R m + p`` with ``N = R N_r Rᵀ``
 (SPEC §2), updates the target filters at the scan's capture stamp, measures the phase gaps around the
-target of the current phase and feeds the phase manager. Per control tick (100 Hz) it predicts every
-filter to the tick time and computes the command of the current phase:
+target of the current phase (a delayed scan about that target's estimate at its stamp, the gaps then
+brought forward by the motion the gap filter predicted since) and feeds the phase manager. Per control
+tick (100 Hz) it predicts every filter to the tick time and computes the command of the current phase:
 
 ======================  ==================================================================
 TAKEOFF                 climb in place to ẑ_g(Target 1) + h; from 0.15 m up, already encircle
@@ -242,8 +243,8 @@ class DefenderBrain:
             # its position there sharpens the centre, or stands in for a point this scan lacks (dropped, or
             # out of view) while the neighbours are seen.
             centre_filter = self.ground if encircled == "ground" else self.intruder
-            estimated = (centre_filter.mean().position - p
-                         if centre_filter.initialized and centre_filter.time == scan.stamp else None)
+            at_stamp = centre_filter.mean_at(scan.stamp)
+            estimated = None if at_stamp is None else at_stamp.position - p
             # A target point far outside its filter's gate (an outlier) must not move the gaps either.
             update = intruder_update if encircled == "intruder" else self.last_ground_update
             refused = update is not None and update.nis > gap_params.centre_outlier_nis  # NaN: not computed
@@ -255,7 +256,7 @@ class DefenderBrain:
                 gaps = measure_gaps(centre[0], friendlies_rel, gap_params.measurement_std, gap_params.min_radius,
                                     gap_params.radial_band, centre[1])
                 if gaps is not None:
-                    self.gap_filter.update(gaps)
+                    self.gap_filter.update(gaps, scan.stamp)
         self.flocking.observe(scan.stamp, friendlies_rel)
         self._advance_mission(scan.stamp, True, intruder_measured, pose.position, *self._estimates())
 
@@ -288,7 +289,7 @@ class DefenderBrain:
         if self.gap_filter.initialized:
             centre = ground if _ENCIRCLED.get(self.mission.phase) == "ground" else intruder
             own_rate = own_angular_rate(own, centre, self._commanded_rate, self.params.phase_filter.min_radius)
-            self.gap_filter.predict(dt, own_rate, self._nominal_rate, self._neighbour_law_gain)
+            self.gap_filter.predict(dt, own_rate, self._nominal_rate, self._neighbour_law_gain, t)
         self._advance_mission(t, False, None, own.position, ground, intruder)
         command = self._command(t, dt, own, ground, intruder)
         if command is None:

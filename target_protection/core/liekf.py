@@ -463,6 +463,25 @@ class TargetLIEKF:
                                     self._speed, self._stopped)
         return self._mean
 
+    def mean_at(self, stamp: float) -> TargetMean | None:
+        """The mean the track had at a past ``stamp`` (s) given every measurement up to it: the posterior of
+        the latest one at or before ``stamp`` (the start, if none), predicted to ``stamp`` (mean only). The
+        current :meth:`mean` at :attr:`time`; None before the track's start, or of its history (max_lag_s),
+        and after :attr:`time`."""
+        if not self._initialized or not stamp <= self._time:
+            return None
+        if stamp == self._time:
+            return self.mean()
+        history = self._history
+        index = bisect.bisect_right([entry.stamp for entry in history], stamp)
+        posterior = history[index - 1].posterior if index else self._base
+        if posterior is None or stamp < posterior.time:
+            return None
+        x, y, theta = _advanced(posterior.x, posterior.y, posterior.theta, posterior.omega, posterior.speed,
+                                stamp - posterior.time)
+        return TargetMean(stamp, np.array((x, y, posterior.z)), theta, posterior.omega, posterior.speed,
+                          posterior.stopped)
+
     # ---------------------------------------------------------------------------- bookkeeping
 
     def _reject(self, reason: str) -> UpdateResult:
@@ -504,13 +523,7 @@ class TargetLIEKF:
         self._estimate = self._mean = None
 
     def _advance_mean(self, dt: float) -> None:
-        """Mean over ``dt`` s by the exact SE(2) exponential of the body twist (v̂ dt, 0, ω̂ dt)."""
-        dx, dy, dtheta = exp_se2(self._speed * dt, 0.0, self._omega * dt)
-        theta = self._theta
-        c, s = math.cos(theta), math.sin(theta)
-        self._x += c * dx - s * dy
-        self._y += s * dx + c * dy
-        self._theta = wrap_angle(theta + dtheta)
+        self._x, self._y, self._theta = _advanced(self._x, self._y, self._theta, self._omega, self._speed, dt)
 
     def _materialize(self) -> None:
         """Bring P up to :attr:`time` from the last written covariance: P ← Φ P_post Φᵀ + Q_d over the
@@ -804,6 +817,14 @@ REINIT_CONSISTENCY_PROBABILITY = 0.999  # χ²(3) quantile of the fixes' disagre
 # m/s²: the agreeing fixes may bend off a straight line this much (SPEC §7: Target 1's teleop steps reach
 # ~1.2 m/s², Target 2's controller 1 m/s²)
 REINIT_MAX_ACCELERATION = 2.0
+
+
+def _advanced(x: float, y: float, theta: float, omega: float, speed: float, dt: float) -> tuple[float, float, float]:
+    """Pose (x, y m, θ rad) after ``dt`` s at yaw rate ω (rad/s) and forward speed v (m/s): the exact SE(2)
+    exponential of the body twist (v dt, 0, ω dt)."""
+    dx, dy, dtheta = exp_se2(speed * dt, 0.0, omega * dt)
+    c, s = math.cos(theta), math.sin(theta)
+    return x + (c * dx - s * dy), y + (s * dx + c * dy), wrap_angle(theta + dtheta)
 
 
 def _isolate(P: Vector, i: int, variance: float) -> None:

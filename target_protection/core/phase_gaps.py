@@ -33,8 +33,8 @@ Decisions (beyond the paper):
   still ~15 mm per axis (Phase 1): gaps about it alone are no better in Phase 1 (its error alone gives
   ≈ 3.0° of d_ahead error, checked on seeds 1000–1001), though better in Phase 2. :func:`gap_centre`
   measures about a blend, weight ``raw_centre_weight`` α on the raw vector and 1 − α on the filter's
-  position at the scan's stamp (the filter has just taken the scan; a delayed scan, for which it is no
-  longer at that stamp, uses the raw vector alone), with variance α²σ² + (1 − α)²``estimate_std``² in R
+  position at the scan's stamp (the filter has just taken the scan; for a delayed one, its mean at that
+  stamp: :meth:`~target_protection.core.liekf.TargetLIEKF.mean_at`), with variance α²σ² + (1 − α)²``estimate_std``² in R
   (the two errors taken independent; ``estimate_std`` is an effective σ, tuned with α). The own phase
   of the controller is about the filtered target too (SPEC §2). Replayed on seeds 1000–1003 (gaps
   against the truth, the recorded closed-loop inputs): α = 1 (raw), 0 (filter only), 0.5, 0.35 gave
@@ -161,6 +161,7 @@ Decisions (beyond the paper):
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import NamedTuple
 
 import numpy as np
@@ -342,6 +343,9 @@ def own_angular_rate(own: Odometry, centre: TargetEstimate | TargetMean | None, 
     return rate if math.isfinite(rate) else fallback
 
 
+MOTION_HISTORY = 64  # timed predict steps remembered for late scans (0.64 s at 100 Hz, beyond max_lag_s)
+
+
 class PhaseGapFilter:
     """Kalman filter on x = [d_ahead, d_behind, β_k, β_j, c] (rad, rad, rad/s, rad/s, rad/s); SPEC §4
     and the module doc.
@@ -379,6 +383,9 @@ class PhaseGapFilter:
         self.n_neighbours = 0
         self._rejections = 0
         self._missing = [0, 0]  # consecutive scans without a measurement of d_ahead, d_behind
+        # (time, Σ predicted Δd_ahead, Σ predicted Δd_behind) after each timed predict: a late scan's gaps
+        # are brought forward by the motion predicted since its stamp (update's ``stamp``).
+        self._motion: deque[tuple[float, float, float]] = deque(maxlen=MOTION_HISTORY)
         self._set_prior(math.pi, math.pi, one=False)
 
     def _set_prior(self, d_ahead: float, d_behind: float, *, one: bool) -> None:
@@ -422,7 +429,8 @@ class PhaseGapFilter:
         """The mean [d_ahead, d_behind, β_k, β_j, c] (rad, rad, rad/s, rad/s, rad/s), gaps unclamped."""
         return (self._da, self._db, self._rk, self._rj, self._c)
 
-    def predict(self, dt: float, own_rate: float, nominal_rate: float, law_gain: float = 0.0) -> None:
+    def predict(self, dt: float, own_rate: float, nominal_rate: float, law_gain: float = 0.0,
+                t: float | None = None) -> None:
         """Advance the mean by ``dt`` s with the own measured angular rate ω_i and the nominal rate
         ω_d (rad/s, CCW about the target): ḋ_ahead = ω_d + c + β_k + u_k − ω_i,
         ḋ_behind = ω_i − ω_d − c − β_j − u_j.
@@ -433,6 +441,8 @@ class PhaseGapFilter:
         two" is the last scan's count: in a larger swarm a scan that misses all but two (a limited view,
         dropouts) would switch the law on about gaps that hold several Defenders; no shipped scenario combines
         n ≥ 4 with partial views, and the swarm-N scenarios run without the law (a radial band).
+        t: the time (s) this step reaches, remembered with the predicted motion for :meth:`update`'s late
+        scans (None: not timed).
         The covariance is propagated lazily (at the next update or read): the linear part of the model is
         time-invariant, so one closed-form step over the elapsed time equals the tick-by-tick one.
         """
@@ -466,11 +476,27 @@ class PhaseGapFilter:
             follow = law_gain * (1.0 / far - 1.0 / d_behind)
             lead = (limit if lead > limit else -limit if lead < -limit else lead) * dt
             follow = (limit if follow > limit else -limit if follow < -limit else follow) * dt
+        if t is not None:
+            _, moved_ahead, moved_behind = self._motion[-1] if self._motion else (t, 0.0, 0.0)
+            self._motion.append((t, moved_ahead + drift + gain * self._rk + lead,
+                                 moved_behind - drift - gain * self._rj - follow))
         self._da = _wrap_2pi(self._da + drift + gain * self._rk + lead)
         self._db = _wrap_2pi(self._db - drift - gain * self._rj - follow)
         self._rk *= decay
         self._rj *= decay
         self._pending += dt
+
+    def _brought_forward(self, measurement: GapMeasurement, stamp: float) -> GapMeasurement:
+        """``measurement``, taken at ``stamp`` s, plus the gap motion the filter has predicted since (the timed
+        predicts after ``stamp``; all that are remembered, for a stamp older than them)."""
+        motion = self._motion
+        if not motion or stamp >= motion[-1][0]:
+            return measurement
+        _, now_ahead, now_behind = motion[-1]
+        _, then_ahead, then_behind = next((entry for entry in reversed(motion) if entry[0] <= stamp), motion[0])
+        za, zb = measurement.z
+        return measurement._replace(z=(_wrap_2pi(za + now_ahead - then_ahead),
+                                       _wrap_2pi(zb + now_behind - then_behind)))
 
     def _propagate(self) -> None:
         """Apply the pending covariance propagation over T s: P ← Φ P Φᵀ + Q_d, in closed form.
@@ -601,8 +627,14 @@ class PhaseGapFilter:
         self._c += gain[4] * innovation
         self._P = [P[k] - gain[i] * column[j] for k, (i, j) in enumerate(_UPPER)]
 
-    def update(self, measurement: GapMeasurement) -> bool:
-        """Correct with one scan's gaps; True if the measurement was used (update or re-init)."""
+    def update(self, measurement: GapMeasurement, stamp: float | None = None) -> bool:
+        """Correct with one scan's gaps; True if the measurement was used (update or re-init).
+
+        stamp: the scan's capture time, s, on the clock of :meth:`predict`'s ``t``. A scan older than the last
+        timed predict (sensor latency: the gaps have moved since) is first brought forward by the gap motion
+        predicted after its stamp, so that it measures the current gaps; None: taken as current."""
+        if stamp is not None:
+            measurement = self._brought_forward(measurement, stamp)
         za, zb = measurement.z
         raa, rab, rbb = measurement.covariance
         n = measurement.n_neighbours
