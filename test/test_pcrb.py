@@ -11,6 +11,7 @@ from reference import jacobian
 from scipy.linalg import expm
 
 from target_protection.analysis.pcrb import (
+    MOVING_SPEED,
     fix_schedule,
     initial_covariance,
     position_bound,
@@ -19,7 +20,7 @@ from target_protection.analysis.pcrb import (
     summarize_pcrb,
     transition_matrices,
 )
-from target_protection.analysis.runlog import PHASE_CODE, RunLog
+from target_protection.analysis.runlog import PHASE_CODE, RunLog, world_to_odom
 from target_protection.core.liekf import TargetLIEKF, discretize
 from target_protection.core.params import TargetFilterParams
 from target_protection.core.se2 import exp_se2, log_se2, wrap_angle
@@ -423,7 +424,7 @@ def test_monte_carlo_oracle_ekf_attains_the_scheduled_bound_under_dropout() -> N
 # ------------------------------------------------------------------------------------ per run
 
 
-SHORT = {"duration_s": 12.0, "intruder.attack_start_s": 8.0}
+SHORT = {"duration_s": 22.0, "intruder.attack_start_s": 6.0, "intruder.start_distance_m": 4.2}  # Phase 2 from ~12 s
 Scans = dict[str, tuple[list[float], list[float], list[float]]]
 
 
@@ -482,7 +483,8 @@ def test_the_runner_records_the_scans_that_delivered_each_target(dropout_run: tu
 
 def test_run_pcrb_updates_only_at_the_scans_that_delivered(dropout_run: tuple[RunLog, Scenario, Scans]) -> None:
     """The Phase 1 bound of a dropout run is the Kalman Riccati recursion on each Defender's own surviving
-    fixes, averaged over its PHASE1 samples; with every scan counted instead it is lower, in both phases."""
+    Target 1 fixes, averaged over its PHASE1 samples, and the Phase 2 bound that of Target 2 on its surviving
+    Target 2 fixes; with every scan counted instead it is lower, in both phases."""
     from target_protection.analysis.metrics import compute_metrics
 
     log, scenario, seen = dropout_run
@@ -498,14 +500,34 @@ def test_run_pcrb_updates_only_at_the_scans_that_delivered(dropout_run: tuple[Ru
         assert doc["phase1"]["bound_rmse_m"][name] == pytest.approx(expected, rel=1e-8)
         measured = metrics["phases"]["phase1"]["target_rmse_m"][name]
         assert doc["phase1"]["efficiency"][name] == pytest.approx(measured / expected, rel=1e-8)
+    # Phase 2: Target 2's bound along its own unicycle motion (heading = horizontal velocity direction), with
+    # the aerial profile, on each Defender's surviving Target 2 fixes, from Target 2's appearance.
+    present = np.flatnonzero(np.isfinite(log.intruder_position[:, 0]))
+    velocity = log.intruder_velocity[present, :2]
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])
+    moves = speed > 0.0
+    assert 0 < np.argmax(moves) < 100  # Target 2 appears at rest, then moves
+    held = np.maximum.accumulate(np.where(moves, np.arange(len(speed)), -1))  # the heading held at rest
+    held[held < 0] = np.argmax(moves)  # before it first moves: the direction it sets off in
+    yaw_rate = np.gradient(np.unwrap(np.arctan2(velocity[held, 1], velocity[held, 0])), DT)
+    phase2 = np.asarray(log.phase == PHASE_CODE[Phase.PHASE2])
+    for i, name in enumerate(log.defenders):
+        fixes = np.zeros(len(log.t), dtype=bool)
+        fixes[np.rint(log.intruder_fix_stamps[i] / DT).astype(int)] = True
+        reference = kalman_reference(yaw_rate, speed, fixes[present], scenario.defender.target_aerial, SIGMA)
+        rows2 = np.flatnonzero(phase2[:, i]) - present[0]
+        assert rows2.size > 500
+        expected = math.sqrt(float(np.mean(reference[rows2])))
+        assert doc["phase2"]["bound_rmse_m"][name] == pytest.approx(expected, rel=1e-8)
+        measured = metrics["phases"]["phase2"]["target_rmse_m"][name]
+        assert doc["phase2"]["efficiency"][name] == pytest.approx(measured / expected, rel=1e-8)
     every = [np.array(seen[name][0]) for name in log.defenders]
     full = run_pcrb(replace(log, ground_fix_stamps=every, intruder_fix_stamps=every), scenario, metrics)
     for key in ("phase1", "phase2"):
         for name in log.defenders:
             dropped, kept = doc[key]["bound_rmse_m"][name], full[key]["bound_rmse_m"][name]
-            assert (dropped is None) == (kept is None)
-            if dropped is not None:
-                assert dropped > 1.05 * kept, (key, name, dropped, kept)
+            assert dropped is not None and kept is not None
+            assert dropped > 1.05 * kept, (key, name, dropped, kept)
 
 
 def test_a_clean_run_counts_every_scan(paper_run: tuple[RunLog, Scenario, Scans]) -> None:
@@ -541,11 +563,22 @@ def test_run_pcrb_on_a_short_run(paper_run: tuple[RunLog, Scenario, Scans]) -> N
         assert 0.01 < bound < SIGMA * math.sqrt(3)
         measured = metrics["phases"]["phase1"]["target_rmse_m"][name]
         assert doc["phase1"]["efficiency"][name] == pytest.approx(measured / bound)
-        assert 0.5 < doc["phase1"]["moving_efficiency"][name] < 2.0
-    phase2 = doc["phase2"]
-    reached = {name: metrics["phases"]["phase2"]["target_rmse_m"][name] is not None for name in log.defenders}
-    for name in log.defenders:
-        assert (phase2["bound_rmse_m"][name] is not None) == reached[name]
+    # The moving efficiency: RMSE over bound, each over the Defender's PHASE1 samples where Target 1 moves
+    # (a clean run: the every-scan bound, as test_a_clean_run_counts_every_scan shows).
+    rows = _phase1_rows(log)
+    moving = log.ground_speed >= MOVING_SPEED
+    assert 0.2 < moving[rows.any(axis=1)].mean() < 0.95  # both kinds of samples
+    error = log.est_ground[..., :3] - world_to_odom(log.odom_from_world, log.ground_position[:, None, :])
+    for i, name in enumerate(log.defenders):
+        mse = position_bound(DT, log.ground_yaw_rate, log.ground_speed, [round(log.ground_fix_stamps[i][0] / DT)],
+                             10, scenario.defender.target_ground, SIGMA)[:, 0]
+        samples = rows[:, i] & moving & np.isfinite(error[:, i, 0])
+        expected = math.sqrt(np.square(error[samples, i]).sum(axis=1).mean() / mse[samples].mean())
+        assert doc["phase1"]["moving_efficiency"][name] == pytest.approx(expected, rel=1e-9)
+        assert doc["phase1"]["moving_efficiency"][name] != pytest.approx(doc["phase1"]["efficiency"][name], rel=1e-3)
+    for name in log.defenders:  # every Defender reached Phase 2, and it has a bound there
+        assert metrics["phases"]["phase2"]["target_rmse_m"][name] is not None
+        assert doc["phase2"]["bound_rmse_m"][name] is not None
     summary = summarize_pcrb([doc, doc])
     mean_bound = float(np.mean(list(doc["phase1"]["bound_rmse_m"].values())))
     assert summary["phase1"]["bound_rmse_m"]["mean"] == pytest.approx(mean_bound)
