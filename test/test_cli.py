@@ -408,6 +408,22 @@ def test_demo_says_it_replaces_out(demo: tuple[Path, Path], tmp_path: Path) -> N
     (other / "thesis.tex").write_text("keep")
     result, _ = _demo(demo, str(other))
     assert result.returncode == 2 and (other / "thesis.tex").read_text() == "keep"
+    # Beside a run's output too: a user's notes (even hidden ones) are never deleted with it.
+    for notes in ("thesis.tex", ".notes"):
+        mixed = tmp_path / f"mixed{notes}"
+        (mixed / "figures").mkdir(parents=True)
+        (mixed / "metrics.json").write_text("{}")
+        (mixed / notes).write_text("keep")
+        result, calls = _demo(demo, str(mixed))
+        assert result.returncode == 2 and notes in result.stderr, result
+        assert (mixed / notes).read_text() == "keep" and (mixed / "metrics.json").exists()
+    swarm_output = tmp_path / "swarm_output"  # everything a swarm demo writes is replaced
+    for folder in ("figures", "bag", "logs"):
+        (swarm_output / folder).mkdir(parents=True)
+    for name in ("metrics.json", "launch.json", "tick_stats.json", "defender_params.yaml"):
+        (swarm_output / name).write_text("{}")
+    result, _ = _demo(demo, str(swarm_output))
+    assert result.returncode == 0 and not swarm_output.exists(), result
 
 
 def test_demo_header_states_usage_and_replacement() -> None:
