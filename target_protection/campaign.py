@@ -13,7 +13,8 @@ consistency samples (rows t, Defender index, NEES, NIS; JSON null for a NaN). ``
 resolved scenario and its hash (SHA-256 of its canonical JSON); ``code_hash`` is that of the package's
 source (:func:`code_hash`). **Resume**: a seed whose run file parses, with the same seed, scenario hash,
 code hash and file layout (``RUN_FORMAT``), is not run again; a folder holding another configuration is
-refused as a whole (:class:`CampaignError`), never mixed; a file that does not parse, of an older layout,
+refused as a whole (:class:`CampaignError`), never mixed (``--force`` runs every seed again and removes
+the run files of another configuration); a file that does not parse, of an older layout,
 or made by other code (*stale*: the package changed since) is run again. Every file is written to a
 temporary name and renamed, so an interrupted campaign leaves whole files only. A summary covers the
 seeds asked for, run now or earlier.
@@ -227,6 +228,17 @@ def _check_folder(folder: Path, point: GridPoint) -> None:
                             f"(hash {str(stored)[:12]}, now {point.hash[:12]}): choose a new --out")
 
 
+def _remove_other_configurations(folder: Path, point: GridPoint) -> None:
+    """Delete the run files in ``folder`` that are not of ``point``'s configuration (or do not parse)."""
+    for path in sorted((folder / "runs").glob("seed-*.json")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            record = None
+        if not isinstance(record, dict) or record.get("scenario_hash") != point.hash:
+            path.unlink()
+
+
 # ------------------------------------------------------------------------------------------ runs
 
 
@@ -266,13 +278,16 @@ def run_sweep(points: Sequence[GridPoint], seeds: Iterable[int], jobs: int, out:
 
     ``resume``: skip finished runs; every folder is checked before anything runs, and one holding another
     configuration raises :class:`CampaignError` with nothing written. Without it every seed runs again
-    and its files are overwritten, whatever the folder held.
+    and its files are overwritten, whatever the folder held; run files of another configuration (other
+    seeds of what the folder held before) are removed, so that the folder can be resumed afterwards.
     """
     seeds = sorted(set(seeds))
     folders = [out / p.label if p.label else out for p in points]
-    if resume:
-        for folder, point in zip(folders, points, strict=True):
+    for folder, point in zip(folders, points, strict=True):
+        if resume:
             _check_folder(folder, point)
+        else:
+            _remove_other_configurations(folder, point)
     records: list[dict[int, dict[str, Any]]] = [{} for _ in points]
     tasks: list[tuple[int, Scenario, str, int]] = []
     stale = 0

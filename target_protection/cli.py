@@ -330,7 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="worker processes (0: one per core; 1: in this process; default: %(default)s)")
     out_arg(p, "output folder (created if missing; a used one is resumed)")
     p.add_argument("--force", action="store_true",
-                   help="run every seed again, overwriting its files, even in a DIR of another configuration")
+                   help="run every seed again, overwriting its files, even in a DIR of another configuration "
+                        "(whose other run files are removed, so that DIR can be resumed afterwards)")
     p.set_defaults(handler=cmd_campaign)
 
     p = command("swarm", "the emulator and one ROS 2 process per Defender, recorded to DIR/bag")

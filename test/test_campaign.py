@@ -184,10 +184,19 @@ def test_a_folder_of_another_configuration_is_refused(tmp_path: Path) -> None:
     (out / "runs" / "seed-0000.json").write_text(json.dumps(record))
     with pytest.raises(CampaignError, match=r"seed-0000\.json"):
         run_sweep([tiny()], range(1), 1, out, progress=False)
-    # --force runs every seed again, whatever the folder held.
+    # --force runs every seed again, whatever the folder held, and removes the runs of another configuration
+    # (seeds it does not run), so that the folder can be resumed with more seeds afterwards.
+    run_campaign(tiny().scenario, range(3), 1, out, resume=False, progress=False)
+    (out / "runs" / "seed-0009.json").write_text("{not json")
     result = run_sweep([tiny(**{"sensors.noise_std": 0.03})], range(1), 1, out, resume=False, progress=False)
     assert result.executed == 1
     assert json.loads((out / "config.json").read_text())["scenario"]["sensors"]["noise_std"] == 0.03
+    assert [path.name for path in sorted((out / "runs").iterdir())] == ["seed-0000.json"]
+    resumed = run_sweep([tiny(**{"sensors.noise_std": 0.03})], range(2), 1, out, progress=False)
+    assert (resumed.executed, resumed.resumed) == (1, 1)
+    kept = run_files(out)  # --force on the same configuration keeps its other seeds
+    again = run_sweep([tiny(**{"sensors.noise_std": 0.03})], range(1), 1, out, resume=False, progress=False)
+    assert again.executed == 1 and run_files(out).keys() == kept.keys()
 
 
 def test_cli_resumes_in_a_used_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
