@@ -273,8 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     scenarios = ", ".join(available_scenarios())
 
     def command(name: str, summary: str, description: str | None = None) -> argparse.ArgumentParser:
-        return sub.add_parser(name, help=summary, epilog=EXIT_STATUSES,
-                              description=description or summary[:1].upper() + summary[1:] + ".")
+        p = sub.add_parser(name, help=summary, epilog=EXIT_STATUSES,
+                           description=description or summary[:1].upper() + summary[1:] + ".")
+        p.set_defaults(command_parser=p)
+        return p
 
     def out_arg(p: argparse.ArgumentParser, what: str = "output folder (created if missing)") -> None:
         p.add_argument("--out", metavar="DIR", required=True, help=what)
@@ -396,7 +398,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, unknown = parser.parse_known_args(argv)
+        if unknown:  # reported by the subcommand's parser: its usage and name, not the top level's
+            args.command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     except SystemExit as exit_:  # argparse has printed the usage error (or the help)
         return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
     try:

@@ -114,6 +114,18 @@ def test_an_invalid_seed_is_refused_before_anything_is_written(capsys: pytest.Ca
     assert fake_ros == {"swarm": [], "replay": [], "bench": []}
 
 
+@pytest.mark.parametrize("argv", [["simulate", "--bogus"], ["simulate", "extra", "a=1"], ["--bogus", "simulate"],
+                                  ["campaign", "--seeds", "1", "--jobz", "2"]])
+def test_unknown_arguments_are_reported_by_their_subcommand(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                            argv: list[str]) -> None:
+    out = tmp_path / "o"
+    status, err = _main(capsys, [*argv, "--out", str(out)])
+    assert status == 2 and not out.exists()
+    command = next(a for a in argv if not a.startswith("-"))
+    assert err.splitlines()[0].startswith(f"usage: target-protection {command} ")
+    assert err.splitlines()[-1].startswith(f"target-protection {command}: error: unrecognized arguments: "), err
+
+
 def test_bench_refuses_a_negative_seed_before_running(capsys: pytest.CaptureFixture[str], no_bench: None) -> None:
     status, err = _main(capsys, ["bench", "--seed", "-1"])
     assert status == 2 and "--seed" in err
