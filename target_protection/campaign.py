@@ -222,7 +222,8 @@ def _check_folder(folder: Path, point: GridPoint) -> None:
     try:
         stored = json.loads(config.read_text()).get("scenario_hash")
     except (OSError, ValueError, AttributeError):
-        stored = None
+        raise CampaignError(f"{config} does not parse: choose a new --out, or pass --force to run every seed "
+                            "again") from None
     if stored != point.hash:
         raise CampaignError(f"{folder} holds runs of another scenario configuration "
                             f"(hash {str(stored)[:12]}, now {point.hash[:12]}): choose a new --out")

@@ -88,6 +88,10 @@ def _fresh_out(out: str, force: bool, results: tuple[str, ...] = _RESULTS) -> Pa
     return path
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _seed_option(name: str, value: int) -> None:
     if value < 0:
         raise UsageError(f"{name} must be >= 0, got {value}")
@@ -114,6 +118,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from target_protection.io.bag import record_run
 
         result = record_run(out / "bag", scenario, args.seed, overwrite=args.force)
+        print(f"recorded {out / 'bag'}")
     else:
         result = run(scenario, args.seed)
     return _report(result.log, out, args.no_figures)
@@ -139,7 +144,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     except CampaignError as error:
         raise UsageError(str(error)) from None
     stale = f" ({result.stale} of them stale: made by other code)" if result.stale else ""
-    print(f"{result.executed} runs executed{stale}, {result.resumed} resumed")
+    print(f"{_count(result.executed, 'run')} executed{stale}, {result.resumed} resumed")
     if len(points) == 1 and not points[0].label:
         summary = result.summaries[0]
         print(json.dumps({k: summary[k] for k in ("runs", "success_rate", "consistency", "pcrb")}, indent=2))

@@ -184,6 +184,11 @@ def test_a_folder_of_another_configuration_is_refused(tmp_path: Path) -> None:
     (out / "runs" / "seed-0000.json").write_text(json.dumps(record))
     with pytest.raises(CampaignError, match=r"seed-0000\.json"):
         run_sweep([tiny()], range(1), 1, out, progress=False)
+    config = (out / "config.json").read_text()
+    (out / "config.json").write_text(config[:40])  # a damaged config.json is named as such
+    with pytest.raises(CampaignError, match=r"config\.json does not parse"):
+        run_sweep([tiny()], range(1), 1, out, progress=False)
+    (out / "config.json").write_text(config)
     # --force runs every seed again, whatever the folder held, and removes the runs of another configuration
     # (seeds it does not run), so that the folder can be resumed with more seeds afterwards.
     run_campaign(tiny().scenario, range(3), 1, out, resume=False, progress=False)
@@ -203,7 +208,7 @@ def test_cli_resumes_in_a_used_folder(tmp_path: Path, capsys: pytest.CaptureFixt
     args = ["campaign", "--scenario", "paper", *TINY_ARGS, "--jobs", "1", "--out", str(tmp_path / "cli")]
     assert main([*args, "--seeds", "1"]) == 0
     assert main([*args, "--seeds", "2"]) == 0
-    assert "1 runs executed, 1 resumed" in capsys.readouterr().out
+    assert "1 run executed, 1 resumed" in capsys.readouterr().out
     assert main([*args, "--seeds", "2", "--param", "sensors.noise_std=0.03"]) == 2
     assert "another scenario configuration" in capsys.readouterr().err
     assert main([*args, "--seeds", "2", "--param", "sensors.noise_std=0.03", "--force"]) == 0

@@ -239,3 +239,7 @@ def test_the_run_summary_puts_the_papers_event_times_beside_ours() -> None:
     assert "phase 2 began 7.500 s after the attack (paper 4.1), neutralization at 61.250 s (paper 43.6)" in text
     metrics["event_times_s"].update(phase2_start=None)
     assert "phase 2 began - s after the attack" in format_run_summary(metrics)
+    metrics.update(realtime_factor=12.5)
+    assert "realtime x12.500 " in format_run_summary(metrics)
+    metrics.update(realtime_factor=None)  # a bag's: no wall time
+    assert "realtime - " in format_run_summary(metrics)

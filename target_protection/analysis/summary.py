@@ -75,9 +75,10 @@ def _delay(events: Mapping[str, float | None], start: str, end: str) -> float | 
 def format_run_summary(metrics: Mapping[str, Any]) -> str:
     """A readable table of one run, our numbers beside the paper's and the project's targets."""
     events = metrics["event_times_s"]
+    realtime = metrics["realtime_factor"]  # None for a bag (no wall time)
     lines = [
         f"scenario {metrics['scenario']}  seed {metrics['seed']}  outcome {metrics['outcome']}  "
-        f"sim {metrics['sim_time_s']:.1f} s  realtime x{_per_defender(metrics['realtime_factor'])}  "
+        f"sim {metrics['sim_time_s']:.1f} s  realtime {'-' if realtime is None else f'x{_per_defender(realtime)}'}  "
         f"collisions {metrics['collisions']}",
         "events (s): " + ", ".join(
             f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in events.items()
