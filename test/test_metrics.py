@@ -44,13 +44,14 @@ def circle_log(n: int = 3, samples: int = 200, radius: float = 0.5, offsets: lis
     return log
 
 
-def test_world_to_odom_is_a_rigid_transform() -> None:
+def test_world_to_odom_is_the_frame_transform() -> None:
+    """odom_from_world (x, y, z, yaw): p_odom = Rz(yaw) p_world + (x, y, z), against the matrix form."""
     rng = np.random.default_rng(0)
     transform = np.array([0.4, -1.0, 0.1, 1.2])
-    a, b = rng.normal(size=3), rng.normal(size=3)
-    mapped = world_to_odom(transform, np.stack([a, b]))
-    assert np.linalg.norm(mapped[0] - mapped[1]) == pytest.approx(np.linalg.norm(a - b))
-    assert mapped[0, 2] - a[2] == pytest.approx(0.1)
+    points = rng.normal(size=(2, 3))
+    c, s = math.cos(1.2), math.sin(1.2)
+    expected = points @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T + transform[:3]
+    np.testing.assert_allclose(world_to_odom(transform, points), expected, atol=1e-12)
 
 
 def test_true_gaps_of_a_known_formation() -> None:
@@ -78,6 +79,23 @@ def test_perfect_estimates_give_zero_errors_and_exact_formation_metrics() -> Non
     assert phase1["ahead_fraction"] == 1.0
     assert phase1["duration_s"] == pytest.approx(2.0)
     assert metrics["phases"]["phase2"]["target_rmse_m"] == {"d1": None, "d2": None, "d3": None, "d4": None}
+
+
+def test_gap_errors_and_formation_error_of_known_offsets() -> None:
+    """phase_gap_rmse_deg is the RMS of the wrapped d_ahead error: a Defender 0.1 rad off scores 5.73°, one
+    off by 2π − 0.05 (across the wrap) 2.86°; formation_error_deg is RMS(true gap − 360°/n): the 0°/60°/120°
+    layout (gaps 60°, 60°, 240°) scores √((60² + 60² + 120²)/3) = 84.85°, with containment 0."""
+    log = circle_log(n=4)
+    log.gaps[..., 0] = log.gaps[..., 1] = math.pi / 2
+    log.gaps[:, 1, 0] += 0.1
+    log.gaps[:, 2, 0] += 2.0 * math.pi - 0.05
+    gaps = compute_metrics(log)["phases"]["phase1"]["phase_gap_rmse_deg"]
+    assert gaps["d1"] == pytest.approx(0.0, abs=1e-9)
+    assert gaps["d2"] == pytest.approx(math.degrees(0.1))
+    assert gaps["d3"] == pytest.approx(math.degrees(0.05))
+    layout = compute_metrics(circle_log(offsets=[0.0, math.radians(60.0), math.radians(120.0)]))["phases"]["phase1"]
+    assert layout["formation_error_deg"] == pytest.approx(math.sqrt((60.0**2 + 60.0**2 + 120.0**2) / 3.0))
+    assert layout["containment_fraction"] == 0.0
 
 
 def test_ahead_fraction_counts_samples_with_a_defender_ahead_of_target_1() -> None:

@@ -54,7 +54,10 @@ def test_in_process_swarm_neutralizes_with_accurate_estimates(context: Context) 
         assert emulator.world.outcome == "neutralized"
         for node in defenders:
             phases = [tr.to_phase.value for tr in node.brain.mission.transitions]
-            assert phases[:4] == ["PHASE1", "TRANSITION", "PHASE2", "NEUTRALIZATION"] or "NEUTRALIZATION" in phases
+            # In order; a Defender still arriving when the collapse begins goes from TRANSITION straight to it.
+            collapse = phases.index("NEUTRALIZATION")
+            assert phases[:2] == ["PHASE1", "TRANSITION"] and phases[2:collapse] in ([], ["PHASE2"]), phases
+            assert phases[collapse + 1:] in ([], ["DONE"]), phases
         stats = emulator.stats.summary()
         assert all(s["on_time_fraction"] > 0.99 for s in stats.values())
         # Target 1 estimate in each Defender's own frame against the truth there, at the end of Phase 1.

@@ -750,5 +750,5 @@ def test_the_vehicle_step_stability_bound_is_where_the_simulated_loop_diverges(z
     below, above = 0.97 * x_bound / SIM_DT, 1.03 * x_bound / SIM_DT
     assert step_is_stable(VehicleParams(natural_frequency=below, damping_ratio=zeta), SIM_DT)
     assert not step_is_stable(VehicleParams(natural_frequency=above, damping_ratio=zeta), SIM_DT)
-    assert final_error(below) < 1e-6 and final_error(above) > 1e-3
+    assert final_error(below) < 1e-12 and final_error(above) > 1.0  # from 1e-6: decays, or grows
     assert step_is_stable(VehicleParams(), SIM_DT)
