@@ -486,26 +486,20 @@ def fly(n: int, seed: int, model: str, response_time: float = PARAMS.response_ti
 
 
 @pytest.mark.parametrize("model", ["vehicle", "double_integrator"])
-@pytest.mark.parametrize("seed", [0, 1])
-def test_three_defenders_converge_without_coming_closer_than_half_a_metre(model: str, seed: int) -> None:
-    result = fly(3, seed, model)
+@pytest.mark.parametrize(("n", "seed", "spread", "centroid", "velocity"), [
+    # Three: a triangle (circumradius < 0.55 m) or, after a head-on approach, a line at the lattice spacing.
+    (3, 0, PARAMS.spacing + 0.1, 0.15, 0.3), (3, 1, PARAMS.spacing + 0.1, 0.15, 0.3),
+    # Ten: a lattice with 0.95 m spacing around the goal.
+    (10, 2, 1.8, 0.2, 0.35), (10, 3, 1.8, 0.2, 0.35),
+])
+def test_defenders_converge_without_coming_closer_than_half_a_metre(model: str, n: int, seed: int, spread: float,
+                                                                      centroid: float, velocity: float) -> None:
+    result = fly(n, seed, model)
     assert result["separation"] >= 0.5
     assert result["arrival"] <= 8.0  # 5 m away: someone is within the Phase-2 arrival radius 1.5 r_min
-    # A triangle (circumradius < 0.55 m) or, after a head-on approach, a line at the lattice spacing.
-    assert result["spread"] <= PARAMS.spacing + 0.1
-    assert result["centroid"] <= 0.15
-    assert result["velocity"] <= 0.3
-
-
-@pytest.mark.parametrize("model", ["vehicle", "double_integrator"])
-@pytest.mark.parametrize("seed", [2, 3])
-def test_ten_defenders_converge_without_coming_closer_than_half_a_metre(model: str, seed: int) -> None:
-    result = fly(10, seed, model)
-    assert result["separation"] >= 0.5
-    assert result["arrival"] <= 8.0
-    assert result["centroid"] <= 0.2
-    assert result["spread"] <= 1.8  # a 10-Defender lattice with 0.95 m spacing around the goal
-    assert result["velocity"] <= 0.35
+    assert result["spread"] <= spread
+    assert result["centroid"] <= centroid
+    assert result["velocity"] <= velocity
 
 
 @pytest.mark.parametrize("response_time", [0.07, 0.25])
