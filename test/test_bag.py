@@ -21,7 +21,7 @@ import yaml
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from target_protection.analysis.runlog import ABSENT, PHASE_CODE
+from target_protection.analysis.runlog import ABSENT, PHASE_CODE, RunLog
 from target_protection.core.brain import DefenderBrain
 from target_protection.core.types import Command, Odometry, Phase, SensorScan, TargetEstimate, Transition
 from target_protection.io import messages as msgs
@@ -423,6 +423,24 @@ def test_bag_is_a_standard_rosbag2(recorded: tuple[RunResult, Path]) -> None:
     assert np.allclose(positions, expected, atol=1e-12)
 
 
+def assert_same_fixes(got: RunLog, want: RunLog) -> None:
+    """The PCRB's schedule: each Defender's fix capture stamps and delivery times (to the bag's ns)."""
+    for name in ("ground_fix_stamps", "intruder_fix_stamps", "ground_fix_delivered", "intruder_fix_delivered"):
+        for a, b in zip(getattr(got, name), getattr(want, name), strict=True):
+            assert len(a) == len(b) and np.abs(a - b).max(initial=0.0) < 1e-9, name
+    assert all(len(stamps) for stamps in want.ground_fix_stamps)
+
+
+def test_a_latency_bag_keeps_when_each_fix_was_delivered(tmp_path: Path) -> None:
+    """Under sensor latency the sensing messages are received 50 ms after their stamps, and read_log gives the
+    PCRB both: the runner's capture stamps and delivery times."""
+    result = record_run(tmp_path / "latency", load_scenario("latency", TINY), 1)
+    got = read_log(tmp_path / "latency")
+    assert_same_fixes(got, result.log)
+    for stamps, delivered in zip(got.ground_fix_stamps, got.ground_fix_delivered, strict=True):
+        np.testing.assert_allclose(delivered - stamps, 0.05, atol=1e-9)
+
+
 def test_read_log_equals_the_runners_log(recorded: tuple[RunResult, Path]) -> None:
     result, path = recorded
     want, got = result.log, read_log(path)
@@ -443,6 +461,7 @@ def test_read_log_equals_the_runners_log(recorded: tuple[RunResult, Path]) -> No
         assert np.array_equal(a[seen][:, [0, 1, 2, 4, 5]], b[seen][:, [0, 1, 2, 4, 5]]), name
         assert np.abs(_wrap(a[seen][:, 3] - b[seen][:, 3])).max() < 1e-12
     assert got.transitions == want.transitions and got.outcome == want.outcome and got.events == want.events
+    assert_same_fixes(got, want)
     assert len(want.transitions) > 6  # the shortened mission goes through its phases
     phases = set(np.unique(want.phase).tolist())
     assert {PHASE_CODE[Phase.PHASE1], PHASE_CODE[Phase.TRANSITION], PHASE_CODE[Phase.PHASE2]} <= phases

@@ -13,6 +13,7 @@ from scipy.linalg import expm
 from target_protection.analysis.pcrb import (
     MOVING_SPEED,
     fix_schedule,
+    known_fixes,
     initial_covariance,
     position_bound,
     run_pcrb,
@@ -238,6 +239,69 @@ def test_bound_on_a_dropped_schedule_equals_a_kalman_riccati_recursion_on_it() -
     np.testing.assert_allclose(bound[17:, 2], information[17:], rtol=1e-7)
     with pytest.raises(ValueError, match="samples"):
         scheduled_bound(DT, omega[:-1], speed[:-1], fixes, GROUND, SIGMA)
+
+
+def test_known_fixes_are_the_newest_capture_delivered_by_each_sample() -> None:
+    """Each sample knows the newest fix (by capture) delivered at or before it; one overtaken in delivery (latency
+    jitter) counts as known with the later one; a delivery after the log is never known; without latency the
+    known fix is the newest fix at or before the sample."""
+    t = np.arange(60) * DT
+    stamps = [np.array([0.1, 0.2, 0.3, 0.4]), np.array([0.1, 0.2, 0.3]), np.array([0.05, 0.25])]
+    delivered = [np.array([0.15, 0.25, 0.32, 0.6]), np.array([0.3, 0.22, 0.31]), np.array([0.05, 0.25])]
+    known = known_fixes(t, stamps, delivered)
+    expected = np.full((60, 3), -1)
+    expected[15:, 0], expected[25:, 0], expected[32:, 0] = 10, 20, 30  # 0.4 arrives at 0.6 s: after the log
+    expected[22:, 1], expected[31:, 1] = 20, 30  # 0.1 (arriving at 0.3 s) is overtaken by 0.2 (at 0.22 s)
+    expected[5:, 2], expected[25:, 2] = 5, 25  # delivered at capture
+    np.testing.assert_array_equal(known, expected)
+    np.testing.assert_array_equal(known[:, 2], _newest(fix_schedule(t, stamps[2:]))[:, 0])
+    with pytest.raises(ValueError, match="4 fix stamps but 3 delivery times"):
+        known_fixes(t, stamps[:1], [delivered[0][:3]])
+
+
+def _newest(fixes: np.ndarray) -> np.ndarray:
+    return np.maximum.accumulate(np.where(fixes, np.arange(len(fixes))[:, None], -1), axis=0)
+
+
+@pytest.mark.parametrize("delay", ["constant", "longer_than_a_scan", "jittered"])
+def test_the_bound_under_latency_is_the_recursion_on_the_fixes_known_by_then(delay: str) -> None:
+    """With fixes reaching the estimator after their capture, the bound at each sample is that of a Kalman
+    filter given exactly the fixes known by then (kalman_reference on that prefix, read there): 5 samples late,
+    25 (three fixes in flight at once) or 0–15 at random (reordering deliveries). It is higher than the
+    capture-time bound once fixes lag, and with no lag at all it is that bound exactly."""
+    rng = np.random.default_rng(12)
+    K, period = 400, 10
+    omega, speed = smooth_motion(rng, K)
+    fixes = np.zeros((K, 3), dtype=bool)
+    fixes[::period, 0] = True
+    fixes[3::period, 1] = rng.random(len(fixes[3::period, 1])) >= 0.3
+    fixes[3, 1] = True
+    fixes[:, 2] = fixes[:, 0]  # a duplicate schedule
+    lag = {"constant": lambda n: np.full(n, 5), "longer_than_a_scan": lambda n: np.full(n, 25),
+           "jittered": lambda n: rng.integers(0, 16, n)}[delay]
+    stamps = [np.flatnonzero(fixes[:, i]) * DT for i in range(3)]
+    delivered = [s + lag(len(s)) * DT for s in stamps[:2]]
+    delivered.append(delivered[0])
+    known = known_fixes(np.arange(K) * DT, stamps, delivered)
+    bound = scheduled_bound(DT, omega, speed, fixes, GROUND, SIGMA, known)
+    plain = scheduled_bound(DT, omega, speed, fixes, GROUND, SIGMA)
+    np.testing.assert_array_equal(bound[:, 2], bound[:, 0])
+    for i in range(2):
+        cache: dict[int, np.ndarray] = {}
+        for k in range(K):
+            h = int(known[k, i])
+            if h < 0:
+                assert np.isnan(bound[k, i])
+                continue
+            if h not in cache:
+                prefix = fixes[:, i].copy()
+                prefix[h + 1:] = False
+                cache[h] = kalman_reference(omega, speed, prefix, GROUND, SIGMA)
+            assert bound[k, i] == pytest.approx(cache[h][k], rel=1e-8), (k, h)
+        lagging = (known[:, i] >= 0) & (known[:, i] != _newest(fixes[:, i:i + 1])[:, 0])
+        assert lagging.any() and (bound[lagging, i] > plain[lagging, i]).all()
+    on_time = known_fixes(np.arange(K) * DT, stamps, stamps)
+    np.testing.assert_array_equal(scheduled_bound(DT, omega, speed, fixes, GROUND, SIGMA, on_time), plain)
 
 
 def test_dropping_fixes_never_lowers_the_bound() -> None:
@@ -522,12 +586,31 @@ def test_run_pcrb_updates_only_at_the_scans_that_delivered(dropout_run: tuple[Ru
         measured = metrics["phases"]["phase2"]["target_rmse_m"][name]
         assert doc["phase2"]["efficiency"][name] == pytest.approx(measured / expected, rel=1e-8)
     every = [np.array(seen[name][0]) for name in log.defenders]
-    full = run_pcrb(replace(log, ground_fix_stamps=every, intruder_fix_stamps=every), scenario, metrics)
+    full = run_pcrb(replace(log, ground_fix_stamps=every, intruder_fix_stamps=every, ground_fix_delivered=every,
+                            intruder_fix_delivered=every), scenario, metrics)  # no latency: delivered at capture
     for key in ("phase1", "phase2"):
         for name in log.defenders:
             dropped, kept = doc[key]["bound_rmse_m"][name], full[key]["bound_rmse_m"][name]
             assert dropped is not None and kept is not None
             assert dropped > 1.05 * kept, (key, name, dropped, kept)
+
+
+def test_a_latency_run_is_bounded_with_the_fixes_delivered_by_each_sample() -> None:
+    """Scans delivered 50 ms after capture: the runner records when, and the bound at a sample uses the fixes
+    delivered by then, higher in both phases than one crediting each fix at its capture (the same log with
+    delivery at capture)."""
+    from target_protection.analysis.metrics import compute_metrics
+
+    log, scenario, _ = _recorded_run("latency", 4)
+    for stamps, delivered in zip(log.ground_fix_stamps, log.ground_fix_delivered, strict=True):
+        np.testing.assert_allclose(delivered - stamps, 0.05, atol=1e-9)
+    metrics = compute_metrics(log)
+    doc = run_pcrb(log, scenario, metrics)
+    at_capture = run_pcrb(replace(log, ground_fix_delivered=log.ground_fix_stamps,
+                                  intruder_fix_delivered=log.intruder_fix_stamps), scenario, metrics)
+    for key in ("phase1", "phase2"):
+        for name in log.defenders:
+            assert doc[key]["bound_rmse_m"][name] > 1.05 * at_capture[key]["bound_rmse_m"][name], (key, name)
 
 
 def test_a_clean_run_counts_every_scan(paper_run: tuple[RunLog, Scenario, Scans]) -> None:

@@ -29,13 +29,18 @@ frame. J_0⁻¹ is the covariance the filter starts from at its first fix (which
 **Measurement schedule.** The realized one: an update at the capture stamp of every scan that
 delivered that target's point to that Defender (the run log's ``ground_fix_stamps`` /
 ``intruder_fix_stamps``), from the first such scan on, with the scenario's sensor σ (not the filter's
-assumed one: the bound is about the data). Dropouts lose points independently of the state and the
+assumed one: the bound is about the data), read at each sample with the fixes *delivered* by then
+(``ground_fix_delivered`` / ``intruder_fix_delivered``; :func:`known_fixes`): under sensor latency the
+estimate at a sample can have used only those, so the bound there is the posterior at the newest of them
+predicted to the sample. Campaign, seeds 0–19, ``latency`` (50 ms), Target 1 in PHASE1: bound 0.0231 m
+(0.0202 m crediting each fix at its capture), RMSE 0.0239 m, efficiency 1.04 (1.19 against the capture-time
+bound; ``paper`` 1.04): the latency costs the information it withholds and no more. Dropouts lose points independently of the state and the
 noise, so the bound conditioned on which scans delivered stays valid, and it charges their information
 loss to the data, not to the filter (every-scan updates would credit the filter with fixes it never
 got). Field-of-view and range losses depend on the geometry, so weakly on past estimates through the
 Defenders' flight; conditioning on them is the usual detection-sequence bound (exact for the flight
-taken as given). Outliers (counted as fixes), latency (the fix is credited at its capture stamp, before
-the filter receives it) and odometry drift (process noise the model leaves out) make the bound looser,
+taken as given). Outliers (counted as fixes), latency jitter (a fix overtaken in delivery counts from
+the later one's arrival) and odometry drift (process noise the model leaves out) make the bound looser,
 never invalid.
 
 **Per run** (:func:`run_pcrb`): the bound on the 3D position RMSE over the instants the SPEC §9 metric
@@ -154,7 +159,8 @@ def initial_covariance(params: TargetFilterParams, measurement_std: float) -> Fl
 
 
 def scheduled_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, fixes: NDArray[np.bool_],
-                    params: TargetFilterParams, measurement_std: float) -> FloatArray:
+                    params: TargetFilterParams, measurement_std: float,
+                    known: NDArray[np.intp] | None = None) -> FloatArray:
     """(K, n) PCRB of the position MSE, tr P_pos (m²), at every sample k for each of n measurement schedules.
 
     The truth's yaw rate (rad/s) and forward speed (m/s) are sampled every dt s, (K,); ``fixes`` (K, n)
@@ -164,8 +170,14 @@ def scheduled_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, fixes: N
     after its fix. NaN before the first fix and in schedules without one. ``params`` gives the model
     (process_std, initial_std); ``measurement_std`` the sensor's σ per axis, m.
 
+    ``known`` (K, n): at each sample, the fix sample of the newest fix that has reached the estimator by then
+    (−1: none yet; :func:`known_fixes`). Sensor latency delivers a fix after its capture: the estimate at
+    sample k can then use the fixes up to ``known[k]`` only, and the bound at k is the posterior at
+    ``known[k]`` predicted to k (NaN while none is known). None: every fix is known at its capture.
+
     Cost: one vectorised pass for the transition matrices, then one loop over the samples from the
-    earliest first fix, all distinct schedules at once (the truth, hence Φ and Q, is shared).
+    earliest first fix, all distinct schedules at once (the truth, hence Φ and Q, is shared); under latency
+    also the posteriors of the fixes in flight, predicted alongside.
     """
     omega = np.asarray(yaw_rate, dtype=float)
     v = np.asarray(speed, dtype=float)
@@ -173,12 +185,16 @@ def scheduled_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, fixes: N
     K, n = fixes.shape
     if len(omega) != K or len(v) != K:
         raise ValueError(f"yaw_rate and speed need the schedule's {K} samples, have {len(omega)} and {len(v)}")
+    if known is not None and np.array_equal(known, _newest_fixes(fixes)):
+        known = None  # every fix known at its capture: the plain recursion
     bound = np.full((K, n), np.nan)
     live = np.flatnonzero(fixes.any(axis=0))
     if not live.size:
         return bound
     # Identical schedules share one recursion.
-    schedules, inverse = np.unique(fixes[:, live], axis=1, return_inverse=True)
+    stacked = fixes[:, live].astype(np.intp) if known is None else np.vstack((fixes[:, live], known[:, live]))
+    unique_columns, inverse = np.unique(stacked, axis=1, return_inverse=True)
+    schedules = unique_columns[:K].astype(bool)
     first = np.argmax(schedules, axis=0)
     begin = int(first.min())
     first_fix = first.tolist()
@@ -193,12 +209,16 @@ def scheduled_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, fixes: N
     samples, columns = np.nonzero(schedules)
     for k, c in zip(samples.tolist(), columns.tolist(), strict=True):
         events.setdefault(k, ([], []))[0 if k == first_fix[c] else 1].append(c)
-    P = np.broadcast_to(P0, (schedules.shape[1], 6, 6)).copy()
-    position = np.empty((K - begin, schedules.shape[1], 3, 3))
+    count = schedules.shape[1]
+    P = np.broadcast_to(P0, (count, 6, 6)).copy()
+    flight = None if known is None else _InFlight(schedules, unique_columns[K:].astype(np.intp))
+    position = np.empty((K - begin, count, 3, 3))
     for k in range(begin, K):
         if k > begin:
             j = k - 1 - begin
             P = Phi[j] @ P @ Phi_t[j] + Q[j]
+            if flight is not None:
+                flight.predict(Phi[j], Phi_t[j], Q[j])
         event = events.get(k)
         if event is not None:
             started, updated = event
@@ -209,11 +229,60 @@ def scheduled_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, fixes: N
                 C = P[updated, :, :3]
                 posterior = P[updated] - C @ np.linalg.solve(C[:, :3] + R, C.transpose(0, 2, 1))
                 P[updated] = 0.5 * (posterior + posterior.transpose(0, 2, 1))
-        position[k - begin] = P[:, :3, :3]
+            if flight is not None:
+                flight.capture(k, started + updated, P)
+        position[k - begin] = (P if flight is None else flight.read(k))[:, :3, :3]
     unique = np.trace(position, axis1=2, axis2=3)
     unique[np.arange(K - begin)[:, None] < (first - begin)[None, :]] = np.nan
     bound[begin:, live] = unique[:, inverse]
     return bound
+
+
+def _newest_fixes(fixes: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """(K, n): at each sample the newest fix sample at or before it (−1: none), i.e. every fix known at capture."""
+    K = fixes.shape[0]
+    newest = np.where(fixes, np.arange(K)[:, None], -1)
+    return np.maximum.accumulate(newest, axis=0)
+
+
+class _InFlight:
+    """The posteriors of the fixes captured but not yet known (sensor latency), predicted every sample, and
+    each schedule's readout: the posterior at its newest known fix, predicted to the current sample."""
+
+    def __init__(self, schedules: NDArray[np.bool_], known: NDArray[np.intp]) -> None:
+        count = schedules.shape[1]
+        # Room for every fix captured after the newest known one, and that one.
+        captured = np.cumsum(schedules, axis=0)
+        known_count = np.where(known >= 0, captured[np.maximum(known, 0), np.arange(count)], 0)
+        self._depth = int((captured - known_count).max()) + 1
+        self._known: NDArray[np.intp] = known
+        self._posterior: FloatArray = np.full((count, self._depth, 6, 6), np.nan)
+        self._sample: NDArray[np.intp] = np.full((count, self._depth), -1, dtype=np.intp)
+        self._slot: NDArray[np.intp] = np.zeros(count, dtype=np.intp)
+        self._readout: FloatArray = np.full((count, 6, 6), np.nan)
+        self._shown: NDArray[np.intp] = np.full(count, -1, dtype=np.intp)
+
+    def predict(self, Phi: FloatArray, Phi_t: FloatArray, Q: FloatArray) -> None:
+        self._posterior = Phi @ self._posterior @ Phi_t + Q
+        self._readout = Phi @ self._readout @ Phi_t + Q
+
+    def capture(self, k: int, columns: list[int], P: FloatArray) -> None:
+        """The schedules ``columns`` took a fix at sample k: keep their posteriors ``P[columns]``."""
+        slots = self._slot[columns]
+        self._posterior[columns, slots] = P[columns]
+        self._sample[columns, slots] = k
+        self._slot[columns] = (slots + 1) % self._depth
+
+    def read(self, k: int) -> FloatArray:
+        """(count, 6, 6): each schedule's covariance given the fixes known at sample k (NaN before the first)."""
+        newest = self._known[k]
+        for c in np.flatnonzero(newest != self._shown).tolist():
+            slot = np.flatnonzero(self._sample[c] == newest[c])
+            if newest[c] >= 0 and not slot.size:
+                raise ValueError(f"schedule {c}: fix at sample {newest[c]} known at {k} but not kept")
+            self._readout[c] = self._posterior[c, slot[0]] if newest[c] >= 0 else np.nan
+        self._shown = newest.copy()
+        return self._readout
 
 
 def position_bound(dt: float, yaw_rate: FloatArray, speed: FloatArray, starts: Sequence[int], period: int,
@@ -236,16 +305,41 @@ def fix_schedule(t: FloatArray, stamps: Sequence[FloatArray]) -> NDArray[np.bool
     """(K, n) schedule of :func:`scheduled_bound` from n Defenders' fix capture stamps (s): True at the
     sample of ``t`` (K,) (s, increasing, uniform) nearest each stamp, if within half a sample period
     (stamps outside the log are dropped)."""
-    K = len(t)
-    fixes = np.zeros((K, len(stamps)), dtype=bool)
-    half = 0.5 * (float(t[1] - t[0]) if K > 1 else 0.01)
+    fixes = np.zeros((len(t), len(stamps)), dtype=bool)
     for i, defender_stamps in enumerate(stamps):
-        s = np.asarray(defender_stamps, dtype=float)
-        k = np.searchsorted(t, s - half)  # the first sample at or after s − half: the nearest, ties low
-        inside = k < K
-        k, s = k[inside], s[inside]
-        fixes[k[t[k] <= s + half], i] = True
+        fixes[_nearest_samples(t, np.asarray(defender_stamps, dtype=float))[0], i] = True
     return fixes
+
+
+def known_fixes(t: FloatArray, stamps: Sequence[FloatArray], delivered: Sequence[FloatArray]) -> NDArray[np.intp]:
+    """(K, n) ``known`` of :func:`scheduled_bound` from n Defenders' fix capture stamps and the times (s) each
+    fix reached the Defender: at each sample of ``t``, the sample of the newest fix (by capture) delivered at
+    or before it, −1 before any. Delivery order may differ from capture order (latency jitter): a fix counts
+    as known once any later-captured one has arrived, which credits the estimator with fixes still in flight
+    (a looser bound, never an invalid one)."""
+    K = len(t)
+    known = np.full((K, len(stamps)), -1, dtype=np.intp)
+    for i, (defender_stamps, defender_delivered) in enumerate(zip(stamps, delivered, strict=True)):
+        if len(defender_stamps) != len(defender_delivered):
+            raise ValueError(f"Defender {i}: {len(defender_stamps)} fix stamps but {len(defender_delivered)} "
+                             "delivery times")
+        captured, inside = _nearest_samples(t, np.asarray(defender_stamps, dtype=float))
+        # The first sample at or after the delivery (1 µs of rounding allowed): a sample's estimate holds the
+        # fixes delivered by its time.
+        arrived = np.searchsorted(t, np.asarray(defender_delivered, dtype=float)[inside] - 1e-6)
+        keep = arrived < K
+        np.maximum.at(known[:, i], arrived[keep], captured[keep])
+    return np.maximum.accumulate(known, axis=0)
+
+
+def _nearest_samples(t: FloatArray, stamps: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    """The sample of ``t`` nearest each stamp within half a sample period, and which stamps have one."""
+    K = len(t)
+    half = 0.5 * (float(t[1] - t[0]) if K > 1 else 0.01)
+    k = np.searchsorted(t, stamps - half)  # the first sample at or after s − half: the nearest, ties low
+    inside = k < K
+    inside[inside] = t[k[inside]] <= stamps[inside] + half
+    return k[inside], inside
 
 
 def _intruder_motion(log: RunLog) -> tuple[FloatArray, FloatArray]:
@@ -278,10 +372,12 @@ def _phase_bound(log: RunLog, scenario: Scenario, rows: NDArray[np.bool_], targe
     sigma = float(scenario.sensors.noise_std)
     if target == "ground":
         params, estimates, position = scenario.defender.target_ground, log.est_ground, log.ground_position
-        yaw_rate, speed, stamps = log.ground_yaw_rate, log.ground_speed, log.ground_fix_stamps
+        yaw_rate, speed = log.ground_yaw_rate, log.ground_speed
+        stamps, delivered = log.ground_fix_stamps, log.ground_fix_delivered
     else:
         params, estimates, position = scenario.defender.target_aerial, log.est_intruder, log.intruder_position
-        (yaw_rate, speed), stamps = _intruder_motion(log), log.intruder_fix_stamps
+        (yaw_rate, speed) = _intruder_motion(log)
+        stamps, delivered = log.intruder_fix_stamps, log.intruder_fix_delivered
     mse = np.full(rows.shape, np.nan)
     # From the truth's first sample to the phase's last one (the bound is causal); fixes before the truth
     # exists (spoofed reports) carry no information about it.
@@ -290,7 +386,8 @@ def _phase_bound(log: RunLog, scenario: Scenario, rows: NDArray[np.bool_], targe
         begin = int(present[0])
         end = min(int(present[-1]), int(np.flatnonzero(rows.any(axis=1))[-1])) + 1
         fixes = fix_schedule(log.t, stamps)[begin:end]
-        mse[begin:end] = scheduled_bound(log.dt, yaw_rate[begin:end], speed[begin:end], fixes, params, sigma)
+        known = known_fixes(log.t[begin:end], stamps, delivered)
+        mse[begin:end] = scheduled_bound(log.dt, yaw_rate[begin:end], speed[begin:end], fixes, params, sigma, known)
     error = estimates[..., :3] - world_to_odom(log.odom_from_world, position[:, None, :])
     return mse, np.einsum("kij,kij->ki", error, error), speed
 

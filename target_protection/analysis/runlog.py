@@ -73,9 +73,12 @@ class RunLog:
     gaps: FloatArray  # (K, n, 2) estimated (d_ahead, d_behind), rad; NaN without an estimate
     radius: FloatArray  # (K, n) commanded encirclement radius, m; NaN outside encirclement
     # Per Defender i: the capture stamps (s, increasing) of its scans that delivered a Target 1 (Target 2)
-    # point: the measurement schedule of the PCRB (analysis.pcrb).
+    # point, and when each reached the Defender (s, same order; later than its stamp under sensor latency):
+    # the measurement schedule of the PCRB (analysis.pcrb).
     ground_fix_stamps: list[FloatArray]
     intruder_fix_stamps: list[FloatArray]
+    ground_fix_delivered: list[FloatArray]
+    intruder_fix_delivered: list[FloatArray]
     transitions: list[dict[str, Any]] = field(default_factory=list)  # {t, defender, from, to, cause}
     outcome: str | None = None
     events: dict[str, float | None] = field(default_factory=dict)  # attack_start, intercept, ...
@@ -121,6 +124,8 @@ def allocate(scenario: str, seed: int, defenders: list[str], samples: int, dt: f
         radius=nan(samples, n),
         ground_fix_stamps=[np.zeros(0) for _ in range(n)],
         intruder_fix_stamps=[np.zeros(0) for _ in range(n)],
+        ground_fix_delivered=[np.zeros(0) for _ in range(n)],
+        intruder_fix_delivered=[np.zeros(0) for _ in range(n)],
     )
 
 

@@ -1133,13 +1133,17 @@ def _new_log(bag: _Bag, truth: _Truth) -> RunLog:
     log.odom_from_world = truth.odom_from_world
     log.events = truth.events
     log.outcome = truth.outcome
-    # The PCRB's schedule: a sensing message is a scan that delivered that target's point, at its capture stamp.
-    sensing = ((tp.SENSING_TARGET_GROUND, log.ground_fix_stamps), (tp.SENSING_INTRUDER, log.intruder_fix_stamps))
-    for topic, fixes in sensing:
+    # The PCRB's schedule: a sensing message is a scan that delivered that target's point, at its capture stamp,
+    # when it was received (on the stamps' clock; the first of repeats).
+    sensing = ((tp.SENSING_TARGET_GROUND, log.ground_fix_stamps, log.ground_fix_delivered),
+               (tp.SENSING_INTRUDER, log.intruder_fix_stamps, log.intruder_fix_delivered))
+    for topic, stamps, delivered in sensing:
         for i, ns in enumerate(bag.defenders):
-            found = bag.columns(topic, ns)
-            if found is not None:
-                fixes[i] = np.unique(found[0]) / 1e9
+            found, stream = bag.columns(topic, ns), bag.stream(topic, ns)
+            if found is not None and stream is not None:
+                unique, first = np.unique(found[0], return_index=True)
+                stamps[i] = unique / 1e9
+                delivered[i] = (np.asarray(stream.received, dtype=np.int64)[first] - truth.clock_offset) / 1e9
     return log
 
 

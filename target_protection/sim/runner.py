@@ -45,7 +45,9 @@ def run(
     log = allocate(scenario.name, seed, world.defender_names, samples, world.dt)
     index = {name: i for i, name in enumerate(world.defender_names)}
     consistency: list[tuple[float, int, float, float]] = []
-    fixes: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in world.defender_names}
+    # Per Defender: (capture stamp, delivery time) of each scan that delivered Target 1, Target 2.
+    fixes: dict[str, tuple[list[tuple[float, float]], list[tuple[float, float]]]] = {
+        name: ([], []) for name in world.defender_names}
     step_ns: list[int] = []
     clock = time.perf_counter_ns
     wall_start = time.perf_counter()
@@ -70,9 +72,9 @@ def run(
             ground_fixes, intruder_fixes = fixes[name]
             for scan in scans:  # outside the timed tick
                 if scan.target_ground is not None:
-                    ground_fixes.append(scan.stamp)
+                    ground_fixes.append((scan.stamp, t))
                 if scan.intruder is not None:
-                    intruder_fixes.append(scan.stamp)
+                    intruder_fixes.append((scan.stamp, t))
             if command is not None:
                 commands[name] = command
             if updated and brain.phase is Phase.PHASE1:
@@ -94,9 +96,11 @@ def run(
         for transition in brain.mission.transitions
     ]
     log.consistency = np.array(consistency, dtype=float).reshape(-1, 4)
-    # Delivery order is capture order but for latency jitter.
-    log.ground_fix_stamps = [np.sort(np.array(fixes[name][0])) for name in world.defender_names]
-    log.intruder_fix_stamps = [np.sort(np.array(fixes[name][1])) for name in world.defender_names]
+    # In capture order (delivery order is capture order but for latency jitter).
+    for i, name in enumerate(world.defender_names):
+        ground, intruder = (np.array(sorted(pairs), dtype=float).reshape(-1, 2) for pairs in fixes[name])
+        log.ground_fix_stamps[i], log.ground_fix_delivered[i] = ground[:, 0].copy(), ground[:, 1].copy()
+        log.intruder_fix_stamps[i], log.intruder_fix_delivered[i] = intruder[:, 0].copy(), intruder[:, 1].copy()
     log.counters = {name: brain.rejections() for name, brain in brains.items()}
     return RunResult(log, step_ns)
 
