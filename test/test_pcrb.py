@@ -13,8 +13,8 @@ from scipy.linalg import expm
 from target_protection.analysis.pcrb import (
     MOVING_SPEED,
     fix_schedule,
-    known_fixes,
     initial_covariance,
+    known_fixes,
     position_bound,
     run_pcrb,
     scheduled_bound,

@@ -26,22 +26,21 @@ noise σ² per axis the body-frame rotation T R_i N_r R_iᵀ Tᵀ of the measure
 frame, so the bound needs only the true yaw rate and speed and is the same in every Defender's odom
 frame. J_0⁻¹ is the covariance the filter starts from at its first fix (which that start consumes).
 
-**Measurement schedule.** The realized one: an update at the capture stamp of every scan that
-delivered that target's point to that Defender (the run log's ``ground_fix_stamps`` /
-``intruder_fix_stamps``), from the first such scan on, with the scenario's sensor σ (not the filter's
-assumed one: the bound is about the data), read at each sample with the fixes *delivered* by then
-(``ground_fix_delivered`` / ``intruder_fix_delivered``; :func:`known_fixes`): under sensor latency the
-estimate at a sample can have used only those, so the bound there is the posterior at the newest of them
-predicted to the sample. Campaign, seeds 0–19, ``latency`` (50 ms), Target 1 in PHASE1: bound 0.0231 m
-(0.0202 m crediting each fix at its capture), RMSE 0.0239 m, efficiency 1.04 (1.19 against the capture-time
-bound; ``paper`` 1.04): the latency costs the information it withholds and no more. Dropouts lose points independently of the state and the
-noise, so the bound conditioned on which scans delivered stays valid, and it charges their information
-loss to the data, not to the filter (every-scan updates would credit the filter with fixes it never
-got). Field-of-view and range losses depend on the geometry, so weakly on past estimates through the
-Defenders' flight; conditioning on them is the usual detection-sequence bound (exact for the flight
-taken as given). Outliers (counted as fixes), latency jitter (a fix overtaken in delivery counts from
-the later one's arrival) and odometry drift (process noise the model leaves out) make the bound looser,
-never invalid.
+**Measurement schedule.** The realized one: an update at the capture stamp of every scan that delivered
+that target's point to that Defender (the run log's ``ground_fix_stamps`` / ``intruder_fix_stamps``), from
+the first such scan on, with the scenario's sensor σ (not the filter's assumed one: the bound is about the
+data), read at each sample with the fixes *delivered* by then (``ground_fix_delivered`` /
+``intruder_fix_delivered``; :func:`known_fixes`): under sensor latency the estimate at a sample can have
+used only those, so the bound there is the posterior at the newest of them predicted to the sample.
+Campaign, seeds 0–19, ``latency`` (50 ms), Target 1 in PHASE1: bound 0.0231 m (0.0202 m crediting each fix
+at its capture), RMSE 0.0239 m, efficiency 1.04 (1.19 against the capture-time bound; ``paper`` 1.04): the
+latency costs the information it withholds and no more. Dropouts lose points independently of the state and
+the noise, so the bound conditioned on which scans delivered stays valid, and it charges their information
+loss to the data, not to the filter (every-scan updates would credit the filter with fixes it never got).
+Field-of-view and range losses depend on the geometry, so weakly on past estimates through the Defenders'
+flight; conditioning on them is the usual detection-sequence bound (exact for the flight taken as given).
+Outliers (counted as fixes), latency jitter (a fix overtaken in delivery counts from the later one's
+arrival) and odometry drift (process noise the model leaves out) make the bound looser, never invalid.
 
 **Per run** (:func:`run_pcrb`): the bound on the 3D position RMSE over the instants the SPEC §9 metric
 uses, sqrt(mean over the Defender's samples in the phase of tr P_pos) with P_pos = P at (x, y, z_g)
