@@ -255,6 +255,9 @@ def test_known_fixes_are_the_newest_capture_delivered_by_each_sample() -> None:
     expected[5:, 2], expected[25:, 2] = 5, 25  # delivered at capture
     np.testing.assert_array_equal(known, expected)
     np.testing.assert_array_equal(known[:, 2], _newest(fix_schedule(t, stamps[2:]))[:, 0])
+    # A delivery time before its capture (a drifting receive clock): known from the capture on, not earlier.
+    early = known_fixes(t, [np.array([0.1, 0.2])], [np.array([0.09, 0.13])])
+    assert early[:, 0].tolist() == [-1] * 10 + [10] * 10 + [20] * 40
     with pytest.raises(ValueError, match="4 fix stamps but 3 delivery times"):
         known_fixes(t, stamps[:1], [delivered[0][:3]])
 

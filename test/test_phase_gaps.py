@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -11,7 +12,7 @@ from scipy.linalg import expm
 from target_protection.core.encirclement import phase_law
 from target_protection.core.params import PhaseFilterParams
 from target_protection.core.phase_gaps import (
-    MOTION_HISTORY,
+    MOTION_HISTORY_S,
     GapMeasurement,
     PhaseGapFilter,
     gap_centre,
@@ -482,14 +483,29 @@ def test_a_late_scan_is_brought_forward_by_the_motion_predicted_since_its_stamp(
         given.update(gaps_measurement(then, n), stamp=stamp)
         without.update(gaps_measurement(then, n))
         assert given.state() == without.state()
-    last = MOTION_HISTORY + 20
-    oldest = timed_predicts(fresh(), range(1, last - MOTION_HISTORY + 2)).state()[:2]  # the oldest step kept
-    newest = timed_predicts(fresh(), range(1, last + 1)).state()[:2]
-    shifted = tuple(z + (b - a) for z, a, b in zip(then, oldest, newest, strict=True))
-    old, reference = timed_predicts(fresh(), range(1, last + 1)), timed_predicts(fresh(), range(1, last + 1))
-    old.update(gaps_measurement(then, n), stamp=0.0)
-    reference.update(gaps_measurement(shifted, n))
-    assert old.state() == pytest.approx(reference.state(), abs=1e-12)
+    # A stamp between two ticks: that step's motion in proportion (its rates hold over it).
+    halfway = timed_predicts(fresh(), range(1, 11))
+    before, after = timed_predicts(fresh(), range(1, 6)).state()[:2], timed_predicts(fresh(), range(1, 7)).state()[:2]
+    at_stamp = tuple(0.5 * (a + b) for a, b in zip(before, after, strict=True))
+    halfway.update(gaps_measurement(at_stamp, n), stamp=0.055)
+    assert halfway.state() == pytest.approx(current.state(), abs=1e-12)
+    # Older than the history: brought forward by all the motion remembered (MOTION_HISTORY_S), the oldest
+    # step's included, whatever the tick rate.
+    for per_second in (100, 250):
+        ticks = range(1, round(1.5 * MOTION_HISTORY_S * per_second) + 1)
+        old = fresh()
+        for k in ticks:
+            old.predict(1.0 / per_second, own_rate=0.6, nominal_rate=1.0, law_gain=1.5, t=k / per_second)
+        oldest = round(old._motion[0][0] * per_second)  # the oldest step kept
+        assert oldest / per_second == pytest.approx(ticks[-1] / per_second - MOTION_HISTORY_S, abs=1.01 / per_second)
+        reference = copy.deepcopy(old)
+        replay = fresh()
+        for k in range(1, oldest):
+            replay.predict(1.0 / per_second, own_rate=0.6, nominal_rate=1.0, law_gain=1.5, t=k / per_second)
+        shifted = tuple(z + (b - a) for z, a, b in zip(then, replay.state()[:2], old.state()[:2], strict=True))
+        old.update(gaps_measurement(then, n), stamp=0.0)
+        reference.update(gaps_measurement(shifted, n))
+        assert old.state() == pytest.approx(reference.state(), abs=1e-12)
 
 
 @pytest.mark.parametrize("n", [1, 2])

@@ -324,8 +324,10 @@ def known_fixes(t: FloatArray, stamps: Sequence[FloatArray], delivered: Sequence
                              "delivery times")
         captured, inside = _nearest_samples(t, np.asarray(defender_stamps, dtype=float))
         # The first sample at or after the delivery (1 µs of rounding allowed): a sample's estimate holds the
-        # fixes delivered by its time.
+        # fixes delivered by its time; never before the capture (a receive clock mapped onto the stamps' by
+        # one offset, as a bag's, may drift ahead of them).
         arrived = np.searchsorted(t, np.asarray(defender_delivered, dtype=float)[inside] - 1e-6)
+        arrived = np.maximum(arrived, captured)
         keep = arrived < K
         np.maximum.at(known[:, i], arrived[keep], captured[keep])
     return np.maximum.accumulate(known, axis=0)
@@ -384,8 +386,7 @@ def _phase_bound(log: RunLog, scenario: Scenario, rows: NDArray[np.bool_], targe
     if present.size:
         begin = int(present[0])
         end = min(int(present[-1]), int(np.flatnonzero(rows.any(axis=1))[-1])) + 1
-        fixes = fix_schedule(log.t, stamps)[begin:end]
-        known = known_fixes(log.t[begin:end], stamps, delivered)
+        fixes, known = fix_schedule(log.t[begin:end], stamps), known_fixes(log.t[begin:end], stamps, delivered)
         mse[begin:end] = scheduled_bound(log.dt, yaw_rate[begin:end], speed[begin:end], fixes, params, sigma, known)
     error = estimates[..., :3] - world_to_odom(log.odom_from_world, position[:, None, :])
     return mse, np.einsum("kij,kij->ki", error, error), speed

@@ -151,6 +151,12 @@ Decisions (beyond the paper):
   after ``reinit_after_rejections`` consecutive rejections (a swap, or a transient the prediction
   cannot follow); a lone gated measurement is rejected as an outlier. A count change within the
   gate (a far friendly appearing or unseen) is an ordinary update.
+* **Late scans** (sensor latency): a scan stamped before the filter's last timed predict is brought
+  forward by the gap motion the filter predicted since its stamp (interpolated within the step that spans
+  it), and its gaps measured about the target filter's mean at the stamp, then taken as a measurement of
+  the current gaps with the scan's R. That leaves out the predicted motion's own uncertainty over the lag
+  (β and c over 50 ms: small beside R) and its correlation with the state. ``latency`` (50 ms), seeds 0–19:
+  gap RMSE Phase 1 / 2 3.53° / 3.43° → 3.34° / 2.89° (``paper`` 2.93° / 2.53°).
 * **Initialization** at the measurement, each gap with variance ``initial_std²`` (wider than the
   measurement's own: right after a start or a neighbour change the rates are unknown and the next
   scans must be able to move the gaps), β and c at (0, ``rate_std²``).
@@ -343,7 +349,7 @@ def own_angular_rate(own: Odometry, centre: TargetEstimate | TargetMean | None, 
     return rate if math.isfinite(rate) else fallback
 
 
-MOTION_HISTORY = 64  # timed predict steps remembered for late scans (0.64 s at 100 Hz, beyond max_lag_s)
+MOTION_HISTORY_S = 1.0  # s of predicted gap motion remembered for late scans (the brain refuses older ones)
 
 
 class PhaseGapFilter:
@@ -383,9 +389,11 @@ class PhaseGapFilter:
         self.n_neighbours = 0
         self._rejections = 0
         self._missing = [0, 0]  # consecutive scans without a measurement of d_ahead, d_behind
-        # (time, Σ predicted Δd_ahead, Σ predicted Δd_behind) after each timed predict: a late scan's gaps
-        # are brought forward by the motion predicted since its stamp (update's ``stamp``).
-        self._motion: deque[tuple[float, float, float]] = deque(maxlen=MOTION_HISTORY)
+        # (time, Σ predicted Δd_ahead, Σ predicted Δd_behind) after each timed predict over the last
+        # MOTION_HISTORY_S, and the sums before the oldest of them: a late scan's gaps are brought forward by
+        # the motion predicted since its stamp (update's ``stamp``).
+        self._motion: deque[tuple[float, float, float]] = deque()
+        self._motion_before = (0.0, 0.0)
         self._set_prior(math.pi, math.pi, one=False)
 
     def _set_prior(self, d_ahead: float, d_behind: float, *, one: bool) -> None:
@@ -477,9 +485,13 @@ class PhaseGapFilter:
             lead = (limit if lead > limit else -limit if lead < -limit else lead) * dt
             follow = (limit if follow > limit else -limit if follow < -limit else follow) * dt
         if t is not None:
-            _, moved_ahead, moved_behind = self._motion[-1] if self._motion else (t, 0.0, 0.0)
-            self._motion.append((t, moved_ahead + drift + gain * self._rk + lead,
-                                 moved_behind - drift - gain * self._rj - follow))
+            motion = self._motion
+            _, moved_ahead, moved_behind = motion[-1] if motion else (t, *self._motion_before)
+            motion.append((t, moved_ahead + drift + gain * self._rk + lead,
+                           moved_behind - drift - gain * self._rj - follow))
+            while motion[0][0] < t - MOTION_HISTORY_S:
+                _, before_ahead, before_behind = motion.popleft()
+                self._motion_before = (before_ahead, before_behind)
         self._da = _wrap_2pi(self._da + drift + gain * self._rk + lead)
         self._db = _wrap_2pi(self._db - drift - gain * self._rj - follow)
         self._rk *= decay
@@ -487,13 +499,24 @@ class PhaseGapFilter:
         self._pending += dt
 
     def _brought_forward(self, measurement: GapMeasurement, stamp: float) -> GapMeasurement:
-        """``measurement``, taken at ``stamp`` s, plus the gap motion the filter has predicted since (the timed
-        predicts after ``stamp``; all that are remembered, for a stamp older than them)."""
+        """``measurement``, taken at ``stamp`` s, plus the gap motion the filter has predicted since: the timed
+        predicts after ``stamp``, the one spanning it in proportion (each step's rates are constant over it);
+        all that are remembered, for a stamp older than them."""
         motion = self._motion
         if not motion or stamp >= motion[-1][0]:
             return measurement
         _, now_ahead, now_behind = motion[-1]
-        _, then_ahead, then_behind = next((entry for entry in reversed(motion) if entry[0] <= stamp), motion[0])
+        then_ahead, then_behind = self._motion_before
+        later = None
+        for entry in reversed(motion):
+            if entry[0] <= stamp:
+                _, then_ahead, then_behind = entry
+                if later is not None:  # part of the step that spans the stamp happened before it
+                    share = (stamp - entry[0]) / (later[0] - entry[0])
+                    then_ahead += share * (later[1] - then_ahead)
+                    then_behind += share * (later[2] - then_behind)
+                break
+            later = entry
         za, zb = measurement.z
         return measurement._replace(z=(_wrap_2pi(za + now_ahead - then_ahead),
                                        _wrap_2pi(zb + now_behind - then_behind)))
