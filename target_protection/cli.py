@@ -372,8 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="straight into DefenderBrain, no ROS: reproduces a headless run's estimates exactly")
     wall_timeout_arg(p, "ROS replay: ")
     figures_arg(p)
-    force_arg(p, "DIR/metrics.json, DIR/figures/ files and, without --offline, DIR/launch.json, DIR/logs/ and "
-                 "DIR/bag, which is removed and recorded anew")
+    force_arg(p, "DIR/metrics.json, DIR/figures/ files and, without --offline, DIR/launch.json, DIR/logs/, "
+                 "DIR/defender_params.yaml (the bag's recorded parameters) and DIR/bag, which is removed and "
+                 "recorded anew")
     p.set_defaults(handler=cmd_replay)
 
     p = command("bench", "timings of the core and the headless simulator, as JSON",
