@@ -13,6 +13,7 @@ from reference import jacobian
 from scipy.linalg import expm
 from scipy.stats import chi2
 
+from target_protection.core import fix_fits
 from target_protection.core import liekf as liekf_module
 from target_protection.core.liekf import TargetLIEKF, UpdateResult, discretize, error_state, nees
 from target_protection.core.params import DefenderParams, TargetFilterParams
@@ -698,7 +699,7 @@ def test_line_fit_rests_on_exactly_the_true_fixes(ghosts: int) -> None:
             t, x, y, var = fixes[k]
             gx, gy = ghost(rng, np.array([x, y]))
             fixes[k] = (t, float(gx), float(gy), var)
-        fit = liekf_module._line_fit(tuple(fixes), fixes[0][0], PARAMS.max_speed)
+        fit = fix_fits.line_fit(tuple(fixes), fixes[0][0], PARAMS.max_speed)
         assert fit is not None
         ux, uy, var_u, px, py, _, used = fit
         kept = [f for f in fixes if f in true]
@@ -719,10 +720,10 @@ def test_line_fit_needs_four_consistent_fixes_and_a_plausible_speed() -> None:
             t, x, y, var = fixes[k]
             gx, gy = ghost(rng, np.array([x, y]))
             fixes[k] = (t, float(gx), float(gy), var)
-        assert liekf_module._line_fit(tuple(fixes), fixes[0][0], PARAMS.max_speed) is None
+        assert fix_fits.line_fit(tuple(fixes), fixes[0][0], PARAMS.max_speed) is None
         fast = line_fixes(rng, 6, 1.3)  # consistent, but faster than any Target 1
-        assert liekf_module._line_fit(tuple(fast), fast[0][0], PARAMS.max_speed) is None
-        fit = liekf_module._line_fit(tuple(fast), fast[0][0], 2.0)
+        assert fix_fits.line_fit(tuple(fast), fast[0][0], PARAMS.max_speed) is None
+        fit = fix_fits.line_fit(tuple(fast), fast[0][0], 2.0)
         assert fit is not None and math.hypot(fit[0], fit[1]) == pytest.approx(1.3, abs=0.15)
 
 
@@ -823,7 +824,7 @@ def test_consistent_chain_agrees_pairwise_and_skips_ghosts() -> None:
             if rng.random() < 0.5 and k < 7:
                 point = ghost(rng, point)
             fixes.append((t, *point.tolist(), var))
-        chain = liekf_module._consistent_chain(tuple(fixes), 3, PARAMS.max_speed, gate)
+        chain = fix_fits.consistent_chain(tuple(fixes), 3, PARAMS.max_speed, gate)
         if chain is not None:
             assert chain[-1] == fixes[-1] and len(chain) == 3
             assert all(agree(a, b) for a, b in itertools.combinations(chain, 2))
@@ -832,11 +833,11 @@ def test_consistent_chain_agrees_pairwise_and_skips_ghosts() -> None:
         if len(true) >= 3:  # the newest is true: three of the target's own fixes always make a chain
             assert chain is not None and all(f in true for f in chain)
         newest_ghost = (*ghost(rng, velocity * 0.8)[:3].tolist(),)
-        assert liekf_module._consistent_chain((*fixes, (0.8, *newest_ghost, var)), 3, PARAMS.max_speed, gate) is None
+        assert fix_fits.consistent_chain((*fixes, (0.8, *newest_ghost, var)), 3, PARAMS.max_speed, gate) is None
     at_limit = tuple((0.2 * k, PARAMS.max_speed * 0.2 * k, 0.0, 0.0, var) for k in range(3))
-    assert liekf_module._consistent_chain(at_limit, 3, PARAMS.max_speed, gate) == list(at_limit)
+    assert fix_fits.consistent_chain(at_limit, 3, PARAMS.max_speed, gate) == list(at_limit)
     too_fast = tuple((0.2 * k, 1.5 * PARAMS.max_speed * 0.2 * k, 0.0, 0.0, var) for k in range(3))
-    assert liekf_module._consistent_chain(too_fast, 3, PARAMS.max_speed, gate) is None
+    assert fix_fits.consistent_chain(too_fast, 3, PARAMS.max_speed, gate) is None
 
 
 def test_frame_invariance() -> None:

@@ -60,8 +60,8 @@ Decisions beyond the paper (evidence: Monte Carlo on tuning seeds >= 1000, SPEC 
   Monte Carlo of the SPEC §7 target, 50 runs, seeds 1000–1049).
 * Robust restart. The hold's fixes include gated ones (a target that drives off is what the held
   model rejects), so outliers and spoofed reports are among them: the line is fitted robustly
-  (consensus over pairs of fixes, then least squares on the consistent ones, :func:`_line_fit`),
-  needs ZUPT_FIT_MIN_FIXES consistent fixes within ZUPT_FIT_WINDOW_S — or, failing that (dropout,
+  (consensus over pairs of fixes, then least squares on the consistent ones, :func:`.fix_fits.line_fit`),
+  needs fix_fits.LINE_FIT_MIN_FIXES consistent fixes within ZUPT_FIT_WINDOW_S — or, failing that (dropout,
   ghosts), within ZUPT_FIT_LONG_WINDOW_S — and a line faster than max_speed, or farther from the
   held position than max_speed allows, is refused (the track stays held). Before (one outlier
   dropped from a 0.5 s window), two bad fixes restarted the track at 1.5–17 m/s; the true fixes
@@ -70,8 +70,8 @@ Decisions beyond the paper (evidence: Monte Carlo on tuning seeds >= 1000, SPEC 
 * Lost track. After lost_after_rejections gated updates in a row the track restarts at the newest
   fix only if reinit_consistent_fixes of the newest gated fixes (itself included) describe one
   plausible motion: pairwise no faster than max_speed, and on a constant-velocity line up to
-  REINIT_MAX_ACCELERATION, within the χ²(3) REINIT_CONSISTENCY_PROBABILITY gate of their noise
-  (:func:`_consistent_chain`). The target's own fixes do; a ghost that teleports at every report
+  fix_fits.REINIT_MAX_ACCELERATION, within the χ²(3) REINIT_CONSISTENCY_PROBABILITY gate of their noise
+  (:func:`.fix_fits.consistent_chain`). The target's own fixes do; a ghost that teleports at every report
   does not, so the filter cannot lock onto it (it coasts until true fixes return). The agreeing
   fixes seed the restarted hold's motion test.
 * Delayed measurements. The posterior after every measurement of the last max_lag_s is kept; a
@@ -88,9 +88,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from target_protection.core.fix_fits import LINE_FIT_MIN_FIXES, Fix, Fix3, consistent_chain, line_fit
 from target_protection.core.params import TargetFilterParams
 from target_protection.core.se2 import between_se2, exp_se2, log_se2, wrap_angle
 from target_protection.core.types import Counters, TargetEstimate, Vector, planar_velocity
@@ -275,8 +275,6 @@ def discretize(dt: float, omega: float, speed: float, q: Vector, coupled: bool =
 
 _Point = tuple[float, float, float]  # a measured position (m, odom)
 _Cov = tuple[float, float, float, float, float, float]  # N's entries 00, 01, 02, 11, 12, 22 (m²)
-_Fix = tuple[float, float, float, float]  # (t s, x m, y m, per-axis variance m²) of a fix in odom
-_Fix3 = tuple[float, float, float, float, float]  # (t s, x m, y m, z m, per-axis variance m²) of a gated fix
 
 
 class _Snapshot(NamedTuple):
@@ -293,8 +291,8 @@ class _Snapshot(NamedTuple):
     stopped: bool
     resolved: bool
     rejections: int
-    hold_fixes: tuple[_Fix, ...]
-    lost_fixes: tuple[_Fix3, ...]
+    hold_fixes: tuple[Fix, ...]
+    lost_fixes: tuple[Fix3, ...]
 
 
 class _Entry(NamedTuple):
@@ -370,8 +368,8 @@ class TargetLIEKF:
         self._stopped = True
         self._resolved = False
         self._rejections = 0
-        self._hold_fixes: tuple[_Fix, ...] = ()  # the recent fixes (a hold's own since its entry): motion tests
-        self._lost_fixes: tuple[_Fix3, ...] = ()  # the gated fixes since the last accepted one (newest last)
+        self._hold_fixes: tuple[Fix, ...] = ()  # the recent fixes (a hold's own since its entry): motion tests
+        self._lost_fixes: tuple[Fix3, ...] = ()  # the gated fixes since the last accepted one (newest last)
         self._history: list[_Entry] = []
         self._base: _Snapshot | None = None
         self._estimate: TargetEstimate | None = None
@@ -650,7 +648,7 @@ class TargetLIEKF:
             if self._rejections < self._params.lost_after_rejections:
                 return UpdateResult(False, nis, "gated", False)
             # Lost: restart only on fixes that agree with each other, never on a teleporting ghost.
-            chain = _consistent_chain(self._lost_fixes, self._params.reinit_consistent_fixes,
+            chain = consistent_chain(self._lost_fixes, self._params.reinit_consistent_fixes,
                                       self._params.max_speed, self._reinit_chi2)
             if chain is None:
                 return UpdateResult(False, nis, "gated", False)
@@ -687,7 +685,7 @@ class TargetLIEKF:
     def _stationary(self) -> bool:
         """No significant velocity in a robust line fit to the fixes of the last zupt_entry_window_s
         (χ²(2) ZUPT_ENTRY_PROBABILITY); True without a fit (too few consistent fixes: v̂ decides)."""
-        fit = _line_fit(self._hold_fixes, self._time - self._params.zupt_entry_window_s, self._params.max_speed)
+        fit = line_fit(self._hold_fixes, self._time - self._params.zupt_entry_window_s, self._params.max_speed)
         if fit is None:
             return True
         ux, uy, var_u = fit[0], fit[1], fit[2]
@@ -727,7 +725,7 @@ class TargetLIEKF:
         """Motion test of a held track; on motion, restart heading, speed, yaw rate and position.
 
         A line is fitted robustly to the fixes of the last ZUPT_FIT_WINDOW_S, or if they are too few
-        of the last ZUPT_FIT_LONG_WINDOW_S (:func:`_line_fit`: the fixes inconsistent with it left
+        of the last ZUPT_FIT_LONG_WINDOW_S (:func:`.fix_fits.line_fit`: the fixes inconsistent with it left
         out, no line faster than max_speed); without one, the track stays held. Motion is declared
         when the mean displacement of the newest ZUPT_EXIT_FIXES of the line's fixes from the held
         position (each clipped at ZUPT_EXIT_CLIP_SIGMAS σ) exceeds the χ²(2) quantile
@@ -742,9 +740,9 @@ class TargetLIEKF:
         fixes = self._hold_fixes
         if len(fixes) < ZUPT_EXIT_FIXES:
             return
-        fit = _line_fit(fixes, self._time - ZUPT_FIT_WINDOW_S, self._params.max_speed)
-        if fit is None and len(fixes) > ZUPT_FIT_MIN_FIXES:
-            fit = _line_fit(fixes, self._time - ZUPT_FIT_LONG_WINDOW_S, self._params.max_speed)
+        fit = line_fit(fixes, self._time - ZUPT_FIT_WINDOW_S, self._params.max_speed)
+        if fit is None and len(fixes) > LINE_FIT_MIN_FIXES:
+            fit = line_fit(fixes, self._time - ZUPT_FIT_LONG_WINDOW_S, self._params.max_speed)
         if fit is None:
             return
         ux, uy, var_u, px, py, var_c, used = fit
@@ -801,22 +799,13 @@ ZUPT_EXIT_CLIP_SIGMAS = 2.5  # each fix's displacement is clipped at this many �
 # (restart speed bias −0.09 m/s against −0.02 m/s over 40 starts from rest), so it is not the first choice.
 ZUPT_FIT_WINDOW_S = 0.5
 ZUPT_FIT_LONG_WINDOW_S = 0.8
-ZUPT_FIT_MIN_FIXES = 4  # consistent fixes a line needs (then one outlier among them stands out)
 ZUPT_EXIT_VELOCITY_PROBABILITY = 0.999  # χ²(2) quantile of the fitted velocity (13.8)
 ZUPT_EXIT_SPEED_PROBABILITY = 0.99  # χ²(1) quantile of a held v̂ (6.63) that ends the hold
 ZUPT_ENTRY_PROBABILITY = 0.95  # χ²(2) quantile the entry window's fitted velocity must stay under (5.99)
 ZUPT_FIXES_KEPT = 12  # fixes of a hold remembered (>= the fit window at 10 Hz, with room for faster sensors)
-# A fix is inconsistent with a line when its squared 2D residual exceeds this many times its per-axis
-# variance (over its share 1 − h of the noise for a fitted line): about 4σ per axis.
-FIT_OUTLIER_SCORE = 32.0
-LEVERAGE_ONE_TOLERANCE = 1e-9  # a fix's noise share 1 − h below this: the line passes through it (h = 1)
 # Re-initialization of a lost track (TargetFilterParams.reinit_consistent_fixes, max_speed).
 LOST_FIXES_KEPT = 8  # gated fixes remembered for the consistency test
-REINIT_WINDOW_S = 1.0  # s: the agreeing fixes lie within this of the newest (max_speed motion grows with it)
 REINIT_CONSISTENCY_PROBABILITY = 0.999  # χ²(3) quantile of the fixes' disagreement beyond plausible motion
-# m/s²: the agreeing fixes may bend off a straight line this much (SPEC §7: Target 1's teleop steps reach
-# ~1.2 m/s², Target 2's controller 1 m/s²)
-REINIT_MAX_ACCELERATION = 2.0
 
 
 def _advanced(x: float, y: float, theta: float, omega: float, speed: float, dt: float) -> tuple[float, float, float]:
@@ -832,148 +821,6 @@ def _isolate(P: Vector, i: int, variance: float) -> None:
     P[i, :] = 0.0
     P[:, i] = 0.0
     P[i, i] = variance
-
-
-def _line_fit(fixes: tuple[_Fix, ...], since: float, max_speed: float
-              ) -> tuple[float, float, float, float, float, float, list[_Fix]] | None:
-    """Robust least-squares constant-velocity line through the fixes at t >= since (odom, m and s).
-
-    Returns (u_x, u_y, var_u, x, y, var_c, used): velocity m/s and its per-axis variance m²/s², the
-    line's position at the newest fix's time with its per-axis variance m², and the fixes it rests
-    on (time order). If a fix is inconsistent with the least-squares line (FIT_OUTLIER_SCORE), the
-    line is found again by a consensus over all pairs of fixes (:func:`_consensus`: robust to half
-    of them or more being outliers that do not agree with each other, a ghost teleporting at every
-    report) and refitted on the consistent ones, the worst dropped while one is still inconsistent
-    (several outliers pull a least-squares line, so that dropping only the worst one is not enough).
-    None with fewer than ZUPT_FIT_MIN_FIXES consistent fixes, or for a line faster than
-    ``max_speed`` m/s: a restart at an impossible speed would lose the track.
-    """
-    used = [f for f in fixes if f[0] >= since - 1e-9]
-    if len(used) < ZUPT_FIT_MIN_FIXES:
-        return None
-    fit = _least_squares(used)
-    if fit is not None and max(fit[-1]) > FIT_OUTLIER_SCORE * fit[-2]:
-        used = _consensus(used, max_speed)
-        fit = _least_squares(used) if len(used) >= ZUPT_FIT_MIN_FIXES else None
-        while fit is not None:
-            scores = fit[-1]
-            worst = max(range(len(used)), key=scores.__getitem__)
-            if scores[worst] <= FIT_OUTLIER_SCORE * fit[-2]:
-                break
-            del used[worst]
-            fit = _least_squares(used) if len(used) >= ZUPT_FIT_MIN_FIXES else None
-    if fit is None:
-        return None
-    t_mean, x_mean, y_mean, ux, uy, stt, var_fix, _ = fit
-    if ux * ux + uy * uy > max_speed * max_speed:
-        return None
-    t_end = fixes[-1][0] - t_mean
-    var_c = var_fix * (1.0 / len(used) + t_end * t_end / stt)
-    return ux, uy, var_fix / stt, x_mean + ux * t_end, y_mean + uy * t_end, var_c, used
-
-
-_PAIRS: dict[int, tuple[NDArray[np.intp], NDArray[np.intp]]] = {}  # n → index arrays (i < j) of all pairs
-
-
-def _consensus(used: list[_Fix], max_speed: float) -> list[_Fix]:
-    """The fixes consistent with the best line through two of them (MSAC), in time order.
-
-    Every pair of fixes (i, j) at distinct times defines a line, unless it is faster than
-    ``max_speed`` beyond the pair's noise; a fix's score is its squared 2D residual from the line
-    over its per-axis variance, capped at FIT_OUTLIER_SCORE, and the pair of least total score wins
-    (most consistent fixes, then the tightest). Its fixes within the cap are returned (the pair's
-    own included); none when no pair is plausible. Vectorized over the pairs (n ≤ ZUPT_FIXES_KEPT).
-    """
-    n = len(used)
-    pairs = _PAIRS.get(n)
-    if pairs is None:
-        pairs = _PAIRS[n] = np.triu_indices(n, 1)
-    i, j = pairs
-    t, x, y, var = np.array(used).T
-    dt = t[j] - t[i]
-    dx, dy = x[j] - x[i], y[j] - y[i]
-    plausible = dt > 1e-9
-    dt = np.where(plausible, dt, 1.0)
-    excess = np.maximum(np.hypot(dx, dy) - max_speed * dt, 0.0)
-    plausible &= excess * excess <= FIT_OUTLIER_SCORE * (var[i] + var[j])
-    if not plausible.any():
-        return []
-    along = (t[None, :] - t[i, None]) / dt[:, None]  # (pairs, n): 0 at fix i, 1 at fix j
-    rx = x[None, :] - x[i, None] - along * dx[:, None]
-    ry = y[None, :] - y[i, None] - along * dy[:, None]
-    score = np.minimum((rx * rx + ry * ry) / var[None, :], FIT_OUTLIER_SCORE)
-    cost = np.where(plausible, score.sum(axis=1), np.inf)
-    keep = score[int(np.argmin(cost))] < FIT_OUTLIER_SCORE
-    return [fix for fix, kept in zip(used, keep.tolist(), strict=True) if kept]
-
-
-def _consistent_chain(fixes: tuple[_Fix3, ...], count: int, max_speed: float, gate: float) -> list[_Fix3] | None:
-    """The newest fix and ``count`` − 1 earlier ones of one plausible motion (time order), or None.
-
-    Collected greedily from the newest back within REINIT_WINDOW_S, skipping fixes that do not fit (a
-    true fix between ghosts still counts): a fix joins if it agrees with every one taken
-    (:func:`_agree`: no faster than ``max_speed`` m/s) and, from the third on, if the one taken before
-    lies on the constant-velocity line between it and the next (:func:`_on_line`). The line test is what
-    stops ghosts confined near the target, which a speed bound over up to a second does not separate;
-    ``gate`` is the χ²(3) quantile both tests use.
-    """
-    newest = fixes[-1]
-    chain = [newest]  # newest first
-    for fix in reversed(fixes[:-1]):
-        if len(chain) >= count or newest[0] - fix[0] > REINIT_WINDOW_S:
-            break
-        if (all(_agree(fix, other, max_speed, gate) for other in chain)
-                and (len(chain) < 2 or _on_line(fix, chain[-1], chain[-2], gate))):
-            chain.append(fix)
-    return chain[::-1] if len(chain) >= count else None
-
-
-def _on_line(a: _Fix3, b: _Fix3, c: _Fix3, gate: float) -> bool:
-    """Fix b (t_a < t_b < t_c) lies on the line from a to c, within the χ²(3) ``gate`` of the noise of its
-    residual plus the chord deviation a_max T²/8 of a target accelerating at REINIT_MAX_ACCELERATION."""
-    span = c[0] - a[0]
-    if not span > 0.0:
-        return False
-    f = (b[0] - a[0]) / span
-    rx, ry, rz = (b[i] - a[i] - f * (c[i] - a[i]) for i in (1, 2, 3))
-    excess = max(0.0, math.sqrt(rx * rx + ry * ry + rz * rz) - 0.125 * REINIT_MAX_ACCELERATION * span * span)
-    return excess * excess <= gate * (b[4] + (1.0 - f) ** 2 * a[4] + f * f * c[4])
-
-
-def _agree(a: _Fix3, b: _Fix3, max_speed: float, gate: float) -> bool:
-    """Two fixes (t, x, y, z, per-axis variance) could be of one target moving at <= max_speed (m/s)."""
-    excess = max(0.0, math.sqrt((a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2 + (a[3] - b[3]) ** 2)
-                 - max_speed * abs(a[0] - b[0]))
-    return excess * excess <= gate * (a[4] + b[4])
-
-
-def _least_squares(used: list[_Fix]) -> tuple[float, float, float, float, float, float, float, list[float]] | None:
-    """(t̄, x̄, ȳ, u_x, u_y, Σ(t − t̄)², mean variance, scores) of the line through ``used``; the
-    scores are each fix's squared residual over its share 1 − h of the noise (h: leverage)."""
-    n = len(used)
-    if n < 3:
-        return None
-    t_mean = sum(f[0] for f in used) / n
-    x_mean = sum(f[1] for f in used) / n
-    y_mean = sum(f[2] for f in used) / n
-    var_fix = sum(f[3] for f in used) / n
-    stt = sxt = syt = 0.0
-    for t, x, y, _ in used:
-        dt = t - t_mean
-        stt += dt * dt
-        sxt += dt * (x - x_mean)
-        syt += dt * (y - y_mean)
-    if stt <= 0.0:
-        return None
-    ux, uy = sxt / stt, syt / stt
-    scores = []
-    for t, x, y, _ in used:
-        share = 1.0 - 1.0 / n - (t - t_mean) ** 2 / stt
-        # Leverage 1 (the only fix at its time, all others sharing one): the line passes through it, so its
-        # residual tells nothing (0/0); it cannot be shown inconsistent.
-        residual = (x - x_mean - ux * (t - t_mean)) ** 2 + (y - y_mean - uy * (t - t_mean)) ** 2
-        scores.append(residual / share if share > LEVERAGE_ONE_TOLERANCE else 0.0)
-    return t_mean, x_mean, y_mean, ux, uy, stt, var_fix, scores
 
 
 def _checked_measurement(stamp: float, y: Vector, N: Vector) -> tuple[_Point, _Cov] | str:
