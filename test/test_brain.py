@@ -365,9 +365,11 @@ def test_a_delayed_scan_measures_the_gaps_about_the_estimate_at_its_stamp_and_br
     expected, as_before = copy.deepcopy(brain.gap_filter), copy.deepcopy(brain.gap_filter)
     expected.update(gaps_about(at_stamp.position - pose.position), scan.stamp)
     as_before.update(gaps_about(None))  # the raw point alone, read as current
+    delayed = brain.counters.counts["scan_delayed"]  # every earlier scan came 50 ms late too
     brain.on_scan(scan)
     assert brain.gap_filter.state() == expected.state()
     assert abs(brain.gap_filter.state()[0] - as_before.state()[0]) > 1e-4
+    assert brain.counters.counts["scan_delayed"] == delayed + 1 and delayed > 50
 
 
 def test_a_scan_without_the_centre_point_still_measures_the_gaps_about_the_estimate() -> None:
@@ -384,6 +386,7 @@ def test_a_scan_without_the_centre_point_still_measures_the_gaps_about_the_estim
     brain, scan = brains[name], world.scans(name)[0]
     brain.on_odometry(world.odometry(name))
     assert brain.phase is Phase.PHASE1 and brain.gap_filter.initialized and len(scan.friendlies) == 2
+    assert "scan_delayed" not in brain.counters.counts  # no latency: every scan at its own tick
     blind = copy.deepcopy(brain)
     before = brain.gap_filter.state()
     # The expected update: the gaps about Target 1's estimate predicted to the scan's stamp, less the own position.

@@ -12,8 +12,9 @@ either way), so:
   margin: measured 0.067 m and 0.091 m);
 * the gap estimates are within 0.25 rad of the recorded ones, and more than 90 % of them equal (1e-9):
   the gap filter takes a scan when it is handed over, so only a scan handed over late moves them apart.
-  A node whose scan came apart under load (a target point after the rest: counted ``scan_late_part``)
-  measured that scan's gaps about its estimate, so for it only the tolerance holds;
+  A node whose scan came apart under load (a target point after the rest: counted ``scan_late_part``), or
+  reached it after a later odometry sample (``scan_delayed``), took that scan after a later tick, so for
+  it only the tolerance holds;
 * an estimate starts at most one tick later, and the Phase 1 metrics agree to 2 mm.
 """
 
@@ -96,11 +97,13 @@ def test_ros_replay_agrees_with_the_headless_estimates(tmp_path: Path) -> None:
         assert np.abs(b[both] - a[both]).max() < GAP_TOLERANCE
         # Scans are published before the odometry of their tick, so a Defender node normally steps with
         # them exactly like the headless brain: most gap samples are equal, not merely close. Unless one
-        # of its scans came apart (a target point after the rest, counted scan_late_part, seen under load):
-        # the gaps took that scan about the estimate, and stay within the tolerance above from then on.
+        # of its scans came apart (a target point after the rest, counted scan_late_part) or came after a
+        # later odometry sample (counted scan_delayed), both seen under load: the gap filter took that scan
+        # after a later tick, and its gaps stay within the tolerance above from then on.
         diff = np.abs(b[both] - a[both]).max(axis=1)
         exact = diff < 1e-9
-        assert "scan_late_part" in logged[ns] or exact.mean() > 0.9, (ns, float(exact.mean()), counts)
+        delayed = "scan_late_part" in logged[ns] or "scan_delayed" in logged[ns]
+        assert delayed or exact.mean() > 0.9, (ns, float(exact.mean()), counts)
     assert compared > 3000
 
     expected, got = compute_metrics(original)["phases"]["phase1"], compute_metrics(replayed)["phases"]["phase1"]

@@ -186,7 +186,9 @@ class DefenderBrain:
         topics, which a node may see in any order): only the target points not taken then are processed
         (counted ``scan_late_part``), since the gaps, the flocking and the mission had that scan already; a
         late Target 2 point the track accepts still goes to the mission as that scan's detection evidence.
-        One with nothing new is refused (``scan_duplicate_stamp``: its information would count twice)."""
+        One with nothing new is refused (``scan_duplicate_stamp``: its information would count twice). A scan
+        stamped before the newest odometry sample (sensor latency, or a node that handed it over a tick late)
+        is counted ``scan_delayed`` and taken at its stamp all the same."""
         self.last_ground_update = None
         pose = self._pose_at(scan.stamp)
         if pose is None:
@@ -203,6 +205,8 @@ class DefenderBrain:
             self.counters.add("scan_late_part")
         self._scans_taken[scan.stamp] = (ground_taken or ground_point is not None,
                                          intruder_taken or intruder_point is not None)
+        if scan.stamp < self._odometry[-1].stamp:
+            self.counters.add("scan_delayed")
         R, p = pose.rotation, pose.position
         ground_rel = self._rotate_point(ground_point, R, "target_ground")
         intruder_rel = self._rotate_point(intruder_point, R, "intruder")
