@@ -544,3 +544,18 @@ def test_dropout_raises_the_bound_itself_beyond_the_issues_1_2() -> None:
     assert ratio > 1.2, ratio  # measured 1.30
     # Fewer fixes can only loosen the bound, at every sample.
     assert (dropped >= full * (1.0 - 1e-9)).all()
+
+
+def test_under_latency_a_transition_is_recorded_when_it_takes_effect() -> None:
+    """A scan delivered 50 ms after capture changes a Defender's phase on arrival: every transition records the
+    sample at which the log first shows the new phase (the capture stamp it carried before is 5 samples
+    earlier, so event times and the detection latency left the sensor's latency out); without latency the
+    two coincide."""
+    quick = {"duration_s": 14.0, "intruder.attack_start_s": 6.0, "intruder.start_distance_m": 4.2}
+    for name in ("paper", "latency"):
+        log = run(load_scenario(name, quick), 2).log
+        attacks = [tr for tr in log.transitions if tr["to"] == Phase.TRANSITION.value]
+        assert len(attacks) == log.n
+        for tr in log.transitions:
+            i, k = log.defenders.index(tr["defender"]), round(tr["t"] / log.dt)
+            assert log.phase[k, i] == PHASE_CODE[Phase(tr["to"])] != log.phase[k - 1, i], (name, tr)

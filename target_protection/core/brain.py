@@ -416,6 +416,8 @@ class DefenderBrain:
 
     def _advance_mission(self, t: float, scan: bool, intruder_measured: Vector | None, own_position: Vector,
                          ground: TargetMean | None, intruder: TargetMean | None, late_part: bool = False) -> None:
+        """The phase manager on the input at ``t`` (s: a scan's capture stamp, or the tick); a transition takes
+        effect, and is recorded, at the newest odometry stamp if that is later (a scan delayed in delivery)."""
         before = self.mission.phase
         if intruder is not None and (
             self._last_intruder_seen is None
@@ -438,6 +440,7 @@ class DefenderBrain:
             collapse_complete=self._collapse_radius is not None
             and self._collapse_radius <= self.params.neutralization.r_stop,
             late_part=late_part,
+            now=max(t, self._odometry[-1].stamp),
         )
         transition = self.mission.update(inputs)
         if transition is None:

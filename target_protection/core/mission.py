@@ -81,7 +81,7 @@ def transition_kind(cause: str) -> str | None:
 class MissionInputs(NamedTuple):
     """What one Defender knows at time ``t``, all in its ``odom`` frame (m)."""
 
-    t: float  # s
+    t: float  # s: when the evidence was taken (a scan's capture stamp), what persistence and timeouts count
     scan: bool  # True at a sensor scan (persistence counts scans)
     target_ground_xy: Vector | None  # estimated Target 1 horizontal position, m
     intruder_measured: Vector | None  # this scan's intruder point (R m + p), m, if the Target 2 track accepted it
@@ -92,6 +92,9 @@ class MissionInputs(NamedTuple):
     # A scan's Target 2 point that arrived after the rest of that scan (its topics travel apart), which the
     # manager had already: it adds the point (detection, last sighting), not a second scan of leaving evidence.
     late_part: bool = False
+    # s: when a decision on this input takes effect, the time its transition records (a scan that reached the
+    # Defender after its stamp, under sensor latency, changes the phase on arrival); None: ``t``.
+    now: float | None = None
 
 
 class _Persistence:
@@ -155,28 +158,28 @@ class PhaseManager:
             self._last_seen = max(self._last_seen, inputs.t)  # a late scan's stamp must not make it older
         phase = self.phase
         if phase is Phase.TAKEOFF:
-            return self._go(inputs.t, Phase.PHASE1, TAKEOFF_COMPLETE) if inputs.takeoff_complete else None
+            return self._go(inputs, Phase.PHASE1, TAKEOFF_COMPLETE) if inputs.takeoff_complete else None
         if phase is Phase.NEUTRALIZATION:
-            return self._go(inputs.t, Phase.DONE, COLLAPSE_COMPLETE) if inputs.collapse_complete else None
+            return self._go(inputs, Phase.DONE, COLLAPSE_COMPLETE) if inputs.collapse_complete else None
         if phase is Phase.DONE:
             return None
         if phase is Phase.PHASE1 or self.returning:
             if self._detected(inputs):
-                return self._go(inputs.t, Phase.TRANSITION, ATTACK)
+                return self._go(inputs, Phase.TRANSITION, ATTACK)
             if phase is Phase.TRANSITION and inputs.target_ground_xy is not None \
                     and _horizontal_distance(inputs.own_position, inputs.target_ground_xy) <= self.arrival_radius:
-                return self._go(inputs.t, Phase.PHASE1, RETURNED)
+                return self._go(inputs, Phase.PHASE1, RETURNED)
             return None
         # TRANSITION (attack) or PHASE2.
         if self._in_red_zone(inputs):
-            return self._go(inputs.t, Phase.NEUTRALIZATION, RED_ZONE)
+            return self._go(inputs, Phase.NEUTRALIZATION, RED_ZONE)
         if self._left(inputs):
-            return self._go(inputs.t, Phase.TRANSITION, RETURN_LEFT)
+            return self._go(inputs, Phase.TRANSITION, RETURN_LEFT)
         if inputs.t - self._last_seen > self.mission.intruder_lost_timeout_s:
-            return self._go(inputs.t, Phase.TRANSITION, RETURN_LOST)
+            return self._go(inputs, Phase.TRANSITION, RETURN_LOST)
         if phase is Phase.TRANSITION and inputs.intruder_estimate is not None \
                 and _horizontal_distance(inputs.own_position, inputs.intruder_estimate) <= self.arrival_radius:
-            return self._go(inputs.t, Phase.PHASE2, ARRIVED)
+            return self._go(inputs, Phase.PHASE2, ARRIVED)
         return None
 
     def _detected(self, inputs: MissionInputs) -> bool:
@@ -199,7 +202,8 @@ class PhaseManager:
             return False
         return _horizontal_distance(inputs.intruder_estimate, inputs.target_ground_xy) <= self.mission.r_safe
 
-    def _go(self, t: float, to_phase: Phase, cause: str) -> Transition:
+    def _go(self, inputs: MissionInputs, to_phase: Phase, cause: str) -> Transition:
+        t = inputs.t if inputs.now is None else inputs.now
         transition = Transition(t=t, from_phase=self.phase, to_phase=to_phase, cause=cause)
         self.transitions.append(transition)
         self.phase = to_phase
