@@ -98,6 +98,22 @@ def test_gap_errors_and_formation_error_of_known_offsets() -> None:
     assert layout["containment_fraction"] == 0.0
 
 
+def test_the_mission_min_distance_covers_mixed_phases_and_leaves_out_takeoff_and_the_collapse() -> None:
+    """Two Defenders 0.2 m apart while one is in TRANSITION and the others in PHASE1: no phase's swarm
+    instants hold it, the run-level minimum does; the same closeness in TAKEOFF or with one of them in
+    NEUTRALIZATION does not count."""
+    log = circle_log(n=3)
+    k = slice(50, 60)
+    log.defender_position[k, 1] = log.defender_position[k, 0] + np.array([0.2, 0.0, 0.0])
+    log.phase[k, 1] = PHASE_CODE[Phase.TRANSITION]
+    metrics = compute_metrics(log)
+    assert metrics["min_defender_distance_m"] == pytest.approx(0.2)
+    assert metrics["phases"]["phase1"]["min_defender_distance_m"] == pytest.approx(0.5 * math.sqrt(3))
+    for phase in (Phase.TAKEOFF, Phase.NEUTRALIZATION):
+        log.phase[k, 1] = PHASE_CODE[phase]
+        assert compute_metrics(log)["min_defender_distance_m"] == pytest.approx(0.5 * math.sqrt(3)), phase
+
+
 def test_ahead_fraction_counts_samples_with_a_defender_ahead_of_target_1() -> None:
     """Ahead: x > 0 in Target 1's body frame (heading 0.3 rad). Three Defenders within ±35° of straight behind it
     (the ring turns by 0.4 rad over the 2 s) are never ahead; one of them moved to its front half is, always."""

@@ -108,6 +108,23 @@ def count_collisions(log: RunLog) -> int:
     return events
 
 
+MISSION_PHASES = (Phase.PHASE1, Phase.TRANSITION, Phase.PHASE2)  # airborne, and not collapsing on purpose
+
+
+def mission_min_defender_distance(log: RunLog) -> float | None:
+    """Smallest 3D distance (m) between two active Defenders over the instants at which every active one is in
+    PHASE1, TRANSITION or PHASE2, whatever the mix: the SPEC §9 target "≥ 0.5 m outside Neutralization",
+    which the per-phase minima (instants with the whole swarm in one phase) do not cover while Defenders
+    detect and arrive at different times. TAKEOFF is left out (the Defenders start on the ground, unspaced),
+    and so are NEUTRALIZATION and DONE (the collapse brings them together on purpose). None without any."""
+    active = log.phase != ABSENT
+    in_mission = np.isin(log.phase, [PHASE_CODE[p] for p in MISSION_PHASES])
+    rows = (in_mission | ~active).all(axis=1) & (active.sum(axis=1) >= 2)
+    if not rows.any():
+        return None
+    return _extreme(pairwise_min_distance(log.defender_position[rows], active[rows]), np.min)
+
+
 RESPACING_TOLERANCE_DEG = 5.0  # formation error that counts as re-spaced after a Defender loss
 RESPACING_HOLD_S = 1.0  # ... once it has held that long (see respacing_time)
 
@@ -319,6 +336,7 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
         "detection_latency_s": None if detection is None or entered_yellow is None else detection - entered_yellow,
         "transitions": sorted(log.transitions, key=lambda tr: (tr["t"], tr["defender"])),
         "collisions": count_collisions(log),
+        "min_defender_distance_m": mission_min_defender_distance(log),
         "sim_time_s": sim_time,
         "wall_time_s": wall if math.isfinite(wall) else None,
         "realtime_factor": sim_time / wall if math.isfinite(wall) and wall > 0 else None,

@@ -30,6 +30,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "phase1.containment_fraction": (">=", 0.99),
     "phase2.containment_fraction": (">=", 0.99),
     "collisions": ("<=", 0.0),
+    "min_defender_distance_m": (">=", 0.5),
     "phase1.min_defender_distance_m": (">=", 0.5),
     "phase2.min_defender_distance_m": (">=", 0.5),
     "phase1.ahead_fraction": (">=", 0.99),

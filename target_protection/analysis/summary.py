@@ -79,7 +79,8 @@ def format_run_summary(metrics: Mapping[str, Any]) -> str:
     lines = [
         f"scenario {metrics['scenario']}  seed {metrics['seed']}  outcome {metrics['outcome']}  "
         f"sim {metrics['sim_time_s']:.1f} s  realtime {'-' if realtime is None else f'x{_per_defender(realtime)}'}  "
-        f"collisions {metrics['collisions']}",
+        f"collisions {metrics['collisions']}  min Defender distance "
+        f"{_per_defender(metrics['min_defender_distance_m'])} m (PHASE1, TRANSITION, PHASE2; target >= 0.5)",
         "events (s): " + ", ".join(
             f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in events.items()
         ) + f"; detection latency {_per_defender(metrics['detection_latency_s'])} s",
