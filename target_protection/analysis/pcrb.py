@@ -377,7 +377,7 @@ def _phase_bound(log: RunLog, scenario: Scenario, rows: NDArray[np.bool_], targe
         stamps, delivered = log.ground_fix_stamps, log.ground_fix_delivered
     else:
         params, estimates, position = scenario.defender.target_aerial, log.est_intruder, log.intruder_position
-        (yaw_rate, speed) = _intruder_motion(log)
+        yaw_rate, speed = _intruder_motion(log)
         stamps, delivered = log.intruder_fix_stamps, log.intruder_fix_delivered
     mse = np.full(rows.shape, np.nan)
     # From the truth's first sample to the phase's last one (the bound is causal); fixes before the truth

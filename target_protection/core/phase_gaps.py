@@ -484,7 +484,7 @@ class PhaseGapFilter:
             follow = law_gain * (1.0 / far - 1.0 / d_behind)
             lead = (limit if lead > limit else -limit if lead < -limit else lead) * dt
             follow = (limit if follow > limit else -limit if follow < -limit else follow) * dt
-        if t is not None:
+        if t is not None:  # the step's sums again, not shared with the mean's: its rounding stays as it was
             motion = self._motion
             _, moved_ahead, moved_behind = motion[-1] if motion else (t, *self._motion_before)
             motion.append((t, moved_ahead + drift + gain * self._rk + lead,
