@@ -559,3 +559,41 @@ def test_under_latency_a_transition_is_recorded_when_it_takes_effect() -> None:
         for tr in log.transitions:
             i, k = log.defenders.index(tr["defender"]), round(tr["t"] / log.dt)
             assert log.phase[k, i] == PHASE_CODE[Phase(tr["to"])] != log.phase[k - 1, i], (name, tr)
+
+
+_STALLED_TEARDOWN = """
+import os, time, rclpy
+from rclpy.node import Node
+from target_protection.ros.process import spin_and_shut_down
+rclpy.init()
+node = Node("stalled")
+print("spinning", flush=True)
+spin_and_shut_down(node, lambda executor: executor.spin(), lambda: (print("finishing", flush=True), time.sleep(60)))
+"""
+
+
+@pytest.mark.parametrize("second", [signal.SIGTERM, signal.SIGINT])
+def test_a_node_whose_shutdown_stalls_ends_at_the_next_signal(second: signal.Signals) -> None:
+    """A launcher stops a node with SIGINT, then SIGTERM after a grace period, then SIGKILL. A node whose
+    shutdown stalls after SIGINT (here its finish callback sleeps; on a loaded machine, DDS teardown) must end
+    at the SIGTERM, or at a second Ctrl-C, not wait for the SIGKILL: rclpy's handlers, still installed, would
+    swallow either."""
+    import subprocess
+    import sys
+
+    import domain_coordinator
+
+    with domain_coordinator.domain_id() as domain:
+        env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain)}
+        child = subprocess.Popen([sys.executable, "-c", _STALLED_TEARDOWN], env=env, stdout=subprocess.PIPE,
+                                 text=True)
+        try:
+            assert child.stdout is not None and child.stdout.readline().strip() == "spinning"
+            child.send_signal(signal.SIGINT)
+            assert child.stdout.readline().strip() == "finishing"
+            child.send_signal(second)
+            assert child.wait(timeout=10) == -second
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()

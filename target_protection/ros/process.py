@@ -13,6 +13,7 @@ import rclpy
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental.events_executor import EventsExecutor
 from rclpy.node import Node
+from rclpy.signals import uninstall_signal_handlers
 
 LAUNCHER_PID_ENV = "TARGET_PROTECTION_LAUNCHER_PID"
 """Environment variable a launcher (:class:`~target_protection.ros.swarm.Children`) sets to its pid."""
@@ -56,6 +57,11 @@ def spin_and_shut_down(node: Node, spin: Callable[[Executor], None], finish: Cal
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # The shutdown is under way: rclpy's handlers would only ask for it again, so a launcher's SIGTERM (sent
+        # when SIGINT has not ended the process within its grace period), or a second Ctrl-C, would be swallowed
+        # by a stalled DDS teardown until SIGKILL. From here either ends the process at once.
+        uninstall_signal_handlers()  # type: ignore[no-untyped-call]
+        signal.signal(signal.SIGINT, signal.SIG_DFL)  # not Python's KeyboardInterrupt, a traceback mid-teardown
         if finish is not None:
             finish()
         executor.shutdown()
