@@ -567,8 +567,8 @@ from rclpy.node import Node
 from target_protection.ros.process import spin_and_shut_down
 rclpy.init()
 node = Node("stalled")
-print("spinning", flush=True)
-spin_and_shut_down(node, lambda executor: executor.spin(), lambda: (print("finishing", flush=True), time.sleep(60)))
+spin_and_shut_down(node, lambda executor: (print("spinning", flush=True), executor.spin()),
+                   lambda: (print("finishing", flush=True), time.sleep(60)))
 """
 
 

@@ -48,11 +48,11 @@ def spin_and_shut_down(node: Node, spin: Callable[[Executor], None], finish: Cal
     ``SingleThreadedExecutor``, for nodes that handle every topic of the run (the emulator): measured
     here, it cuts the per-message cost enough that the Defenders' ticks stay on time on two cores."""
     executor: Executor = EventsExecutor() if events else SingleThreadedExecutor()
-    executor.add_node(node)
-    # Everything built so far (modules, node, brain) lives until the end: keep it out of the garbage
-    # collector's full passes, which would otherwise stall a control tick now and then.
-    gc.freeze()
-    try:
+    try:  # from here a Ctrl-C, even before the spin, shuts down cleanly
+        executor.add_node(node)
+        # Everything built so far (modules, node, brain) lives until the end: keep it out of the garbage
+        # collector's full passes, which would otherwise stall a control tick now and then.
+        gc.freeze()
         spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
