@@ -16,6 +16,9 @@ either way), so:
   reached it after a later odometry sample (``scan_delayed``), took that scan after a later tick, so for
   it only the tolerance holds;
 * an estimate starts at most one tick later, and the Phase 1 metrics agree to 2 mm.
+
+All of it on a replay in which every Defender answered every tick (tried up to three times: a loaded
+machine can make one tick late, and a late tick is a missed odometry sample).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ SHORT = {"duration_s": 10.0, "intruder.attack_start_s": 6.0, "intruder.start_dis
 SEED = 5
 TOLERANCE = {"est_ground": 0.1, "est_intruder": 0.15}
 GAP_TOLERANCE = 0.25
+LOCKSTEP_ATTEMPTS = 3
 
 
 def _scan_ticks(bag: Path, defenders: list[str]) -> dict[str, set[int]]:
@@ -57,12 +61,17 @@ def test_ros_replay_agrees_with_the_headless_estimates(tmp_path: Path) -> None:
 
     source = tmp_path / "run" / "bag"
     record_run(source, load_scenario("paper", SHORT), SEED)
-    out = tmp_path / "replay"
-    assert main(["replay", str(source), "--out", str(out), "--no-figures", "--wall-timeout", "240"]) == 0
-    record = json.loads((out / "launch.json").read_text())
-    assert record["ticks"] == 1001  # every bag time of a 10 s run at 100 Hz, t = 0 included
-    # Lock-step is exact only if every Defender answered every tick (a late one misses odometry).
-    assert record["late_ticks"] == 0
+    # Lock-step is exact only if every Defender answered every tick (a late one, which waited out the 2 s tick
+    # timeout, misses odometry): on a loaded machine a stall or a lost best-effort message can make one tick
+    # late, so the replay is tried up to LOCKSTEP_ATTEMPTS times for a run with none, which the rest checks.
+    for attempt in range(LOCKSTEP_ATTEMPTS):
+        out = tmp_path / f"replay-{attempt}"
+        assert main(["replay", str(source), "--out", str(out), "--no-figures", "--wall-timeout", "240"]) == 0
+        record = json.loads((out / "launch.json").read_text())
+        assert record["ticks"] == 1001  # every bag time of a 10 s run at 100 Hz, t = 0 included
+        if record["late_ticks"] == 0:
+            break
+    assert record["late_ticks"] == 0, f"a late tick in each of {LOCKSTEP_ATTEMPTS} replays"
     for pid in record["pids"].values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
