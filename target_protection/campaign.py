@@ -201,14 +201,20 @@ def _run_path(folder: Path, seed: int) -> Path:
     return folder / "runs" / f"seed-{seed:04d}.json"
 
 
-def _load_run(path: Path, seed: int, expected_hash: str) -> dict[str, Any] | None:
-    """The run stored at ``path`` (maybe stale: see its ``code_hash``), None if absent or unreadable;
-    refuses another configuration."""
+def _read_record(path: Path) -> dict[str, Any] | None:
+    """The JSON object stored at ``path``; None if absent, unreadable or not an object."""
     try:
         record = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(record, dict) or record.get("seed") != seed or record.get("format") != RUN_FORMAT:
+    return record if isinstance(record, dict) else None
+
+
+def _load_run(path: Path, seed: int, expected_hash: str) -> dict[str, Any] | None:
+    """The run stored at ``path`` (maybe stale: see its ``code_hash``), None if absent or unreadable;
+    refuses another configuration."""
+    record = _read_record(path)
+    if record is None or record.get("seed") != seed or record.get("format") != RUN_FORMAT:
         return None
     if record.get("scenario_hash") != expected_hash:
         raise CampaignError(f"{path} is a run of another scenario configuration: choose a new --out")
@@ -232,11 +238,8 @@ def _check_folder(folder: Path, point: GridPoint) -> None:
 def _remove_other_configurations(folder: Path, point: GridPoint) -> None:
     """Delete the run files in ``folder`` that are not of ``point``'s configuration (or do not parse)."""
     for path in sorted((folder / "runs").glob("seed-*.json")):
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, ValueError):
-            record = None
-        if not isinstance(record, dict) or record.get("scenario_hash") != point.hash:
+        record = _read_record(path)
+        if record is None or record.get("scenario_hash") != point.hash:
             path.unlink()
 
 
